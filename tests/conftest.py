@@ -1,0 +1,49 @@
+"""Shared test helpers: run a script as a user would, and read back what it logged."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# One thread per test process: the suite must not fight itself on a 2-core machine.
+torch.set_num_threads(1)
+
+
+def _run(script, *args, cwd, timeout=600):
+    """Run `python <script> <args>` from `cwd`, as a user would from a shell."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONHASHSEED="0")
+    return subprocess.run(
+        [sys.executable, str(ROOT / script), *map(str, args)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.fixture
+def run_script(tmp_path):
+    """`run_script("sac.py", "--total-timesteps", 100)` runs in a fresh folder; returns CompletedProcess."""
+    return lambda script, *args, timeout=600: _run(script, *args, cwd=tmp_path, timeout=timeout)
+
+
+def read_scalars(run_dir):
+    """{tag: [(step, value), ...]} of every scalar in the TensorBoard events under run_dir."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def only_run_dir(cwd):
+    """The single run folder a script wrote under cwd/runs/."""
+    runs = sorted((Path(cwd) / "runs").iterdir())
+    assert len(runs) == 1, runs
+    return runs[0]
