@@ -1,0 +1,312 @@
+"""DQN with the paper's Table 4 settings, the baseline of DouBel's discrete-action experiments.
+
+"Why not both? Combining Bellman losses in deep reinforcement learning", App. A.4. The Q-network is
+written as features phi_theta(s) and a linear head (w, b), one output per action, so that
+`diff -u dqn.py dqn_doubel.py` shows what DouBel adds and nothing else.
+
+    python dqn.py --env-id MinAtar/Breakout-v1   # also Asterix, Freeway, Seaquest, SpaceInvaders; LunarLander-v3
+"""
+
+import logging
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment, part of the run folder's name"""
+    seed: int = 1
+    """seed of Python, NumPy, torch and the environment"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default); use 1 for seeds run side by side"""
+    save_model: bool = False
+    """save the Q-network to runs/<run_name>/model.pt at the end"""
+    env_id: str = "MinAtar/Breakout-v1"
+    """the Gymnasium id of a discrete-action environment (MinAtar/<Game>-v1, LunarLander-v3, CartPole-v1)"""
+    total_timesteps: int = 1_000_000
+    """environment steps in the whole run"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity"""
+    gamma: float = 0.99
+    """discount factor"""
+    target_every: int = 1
+    """copy the Q-network into the target network every N gradient steps (the paper: 1)"""
+    batch_size: int = 256
+    """minibatch size of each gradient step (Table 4 gives none; 256 as in the SAC experiments, Table 3)"""
+    learning_starts: int = 10_000
+    """environment steps before the first gradient step"""
+    train_frequency: int = 1
+    """one gradient step every N environment steps"""
+    learning_rate: float = 3e-4
+    """Adam learning rate"""
+    start_e: float = 1.0
+    """exploration epsilon at the first step"""
+    end_e: float = 0.05
+    """exploration epsilon at the end of the decay, kept until the end"""
+    exploration_fraction: float = 0.1
+    """fraction of --total-timesteps over which epsilon decays linearly from --start-e to --end-e"""
+    eval_every: int = 10_000
+    """evaluate the greedy policy (epsilon 0) every N environment steps (0: never)"""
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    log_every: int = 1_000
+    """write the losses to TensorBoard every N environment steps"""
+
+
+def fail(message):
+    """Bad input: one line on stderr and exit code 2, before any work is done."""
+    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def register_minatar():
+    """Register MinAtar/<Game>-v0 and -v1 (minimal action sets) with Gymnasium."""
+    logging.disable(logging.WARNING)  # minatar warns on import when seaborn, needed only to render, is missing
+    import minatar.gym
+
+    logging.disable(logging.NOTSET)
+    minatar.gym.register_envs()
+
+
+def check_args(args):
+    """Validate the flags and the environment; returns the environment, made once."""
+    if args.target_every < 1:
+        fail(f"--target-every must be >= 1 (gradient steps between target copies), got {args.target_every}")
+    for name in ("total_timesteps", "buffer_size", "batch_size", "train_frequency", "eval_episodes", "log_every"):
+        if getattr(args, name) <= 0:
+            fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.learning_starts < 1 or args.eval_every < 0 or args.threads < 0:
+        fail("--learning-starts must be >= 1, --eval-every and --threads >= 0")
+    if not (0.0 <= args.end_e <= 1.0 and 0.0 <= args.start_e <= 1.0 and 0.0 < args.exploration_fraction <= 1.0):
+        fail("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
+    register_minatar()
+    if args.env_id not in gym.registry:
+        fail(f"unknown environment '{args.env_id}' (not in Gymnasium's registry)")
+    env = gym.make(args.env_id)
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        fail(f"DQN needs a discrete (Discrete) action space; {args.env_id} has {env.action_space}")
+    if not isinstance(env.observation_space, gym.spaces.Box):
+        fail(f"DQN here needs a Box observation space; {args.env_id} has {env.observation_space}")
+    return env
+
+
+def mlp(sizes):
+    """Linear layers with ReLU between them, and after the last one."""
+    return nn.Sequential(*[m for i, o in zip(sizes[:-1], sizes[1:]) for m in (nn.Linear(i, o), nn.ReLU())])
+
+
+class QNetwork(nn.Module):
+    """Q(s, .) = phi_theta(s) . w + b (Sec. 2), one output per action: `phi` holds theta, `head` is (w, b)."""
+
+    def __init__(self, obs_dim, n_actions, layers=3, hidden=256):
+        super().__init__()
+        self.phi = mlp([obs_dim] + [hidden] * layers)
+        self.head = nn.Linear(hidden, n_actions)
+
+    def features(self, obs):
+        return self.phi(obs.flatten(1))  # MinAtar's 10x10xC grids are read as flat vectors
+
+    def forward(self, obs):
+        return self.head(self.features(obs))
+
+
+class Batch(NamedTuple):
+    observations: torch.Tensor
+    actions: torch.Tensor
+    next_observations: torch.Tensor
+    rewards: torch.Tensor
+    dones: torch.Tensor  # 1 only where s' is terminal: truncation by a time limit still bootstraps
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions (s, a, r, s', d) on `device`; observations keep their dtype (MinAtar: bool)."""
+
+    def __init__(self, size, obs_shape, obs_dtype, device):
+        self.size, self.pos, self.full, self.device = size, 0, False, device
+        dtype = torch.bool if obs_dtype == np.bool_ else torch.float32
+        self.observations = torch.zeros((size, *obs_shape), dtype=dtype, device=device)
+        self.next_observations = torch.zeros((size, *obs_shape), dtype=dtype, device=device)
+        self.actions = torch.zeros(size, dtype=torch.long, device=device)
+        self.rewards = torch.zeros(size, device=device)
+        self.dones = torch.zeros(size, device=device)
+
+    def add(self, obs, next_obs, action, reward, terminated):
+        i = self.pos
+        self.observations[i] = torch.as_tensor(obs, device=self.device)
+        self.next_observations[i] = torch.as_tensor(next_obs, device=self.device)
+        self.actions[i] = int(action)
+        self.rewards[i] = float(reward)
+        self.dones[i] = float(terminated)
+        self.pos = (i + 1) % self.size
+        self.full = self.full or self.pos == 0
+
+    def __len__(self):
+        return self.size if self.full else self.pos
+
+    def sample(self, batch_size):
+        """A uniform minibatch, observations cast to float32."""
+        idx = torch.randint(0, len(self), (batch_size,), device=self.device)
+        return Batch(self.observations[idx].float(), self.actions[idx], self.next_observations[idx].float(),
+                     self.rewards[idx], self.dones[idx])
+
+
+def collect_step(env, obs, action, rb):
+    """Take one environment step from obs and store it; returns (the observation to act from, r, episode over).
+
+    s' is the real next observation even when the episode is truncated; d = 1 only on termination. The reset is
+    manual, so no transition that crosses two episodes ever reaches the buffer.
+    """
+    next_obs, reward, terminated, truncated, _ = env.step(action)
+    rb.add(obs, next_obs, action, reward, terminated)
+    if terminated or truncated:
+        next_obs, _ = env.reset()
+    return next_obs, float(reward), terminated or truncated
+
+
+def dqn_loss(q_network, target_network, data, gamma):
+    """The FQE loss of DQN, (Q(s,a) - T)^2 (Alg. 2 without the DouBel term). Returns (the loss, the scalars to log)."""
+    with torch.no_grad():
+        # T = r + gamma (1-d) max_a' Qtarg(s', a')
+        target = data.rewards + gamma * (1 - data.dones) * target_network(data.next_observations).max(1).values
+    feat_sa = q_network.features(data.observations)  # phi_theta(s)
+    q_sa = q_network.head(feat_sa).gather(1, data.actions[:, None]).view(-1)  # phi_theta(s) . w_a + b_a
+    qf_loss = F.mse_loss(q_sa, target)
+    return qf_loss, {
+        "losses/qf_loss": qf_loss,
+        "losses/qf_values": q_sa.mean(),
+    }
+
+
+@torch.no_grad()
+def bellman_error(q_network, data, gamma):
+    """Mean squared Bellman residual of the current network on a batch, (r + gamma (1-d) max_a' Q(s',a') - Q(s,a))^2."""
+    q_next = q_network(data.next_observations).max(1).values
+    q_sa = q_network(data.observations).gather(1, data.actions[:, None]).view(-1)
+    return (data.rewards + gamma * (1 - data.dones) * q_next - q_sa).pow(2).mean()
+
+
+def linear_schedule(start_e, end_e, duration, t):
+    """Epsilon at step t: from start_e down to end_e over `duration` steps, then end_e."""
+    return max(end_e, start_e + (end_e - start_e) * t / duration)
+
+
+def evaluate(q_network, env, episodes, device):
+    """Mean undiscounted return of the greedy policy (epsilon 0) over `episodes` episodes."""
+    returns = []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        done, episodic_return = False, 0.0
+        while not done:
+            with torch.no_grad():
+                action = q_network(torch.as_tensor(obs, device=device)[None].float()).argmax(1)
+            obs, reward, terminated, truncated, _ = env.step(action.item())
+            episodic_return += float(reward)
+            done = terminated or truncated
+        returns.append(episodic_return)
+    return float(np.mean(returns))
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    env = check_args(args)
+    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    env.action_space.seed(args.seed)
+    eval_env = gym.make(args.env_id)
+    eval_env.reset(seed=args.seed + 10_000)
+    obs_dim, n_actions = int(np.prod(env.observation_space.shape)), int(env.action_space.n)
+
+    q_network = QNetwork(obs_dim, n_actions).to(device)
+    target_network = QNetwork(obs_dim, n_actions).to(device)
+    target_network.load_state_dict(q_network.state_dict())
+    fused = device.type in ("cpu", "cuda")  # one fused kernel per optimizer step instead of one per tensor
+    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+    rb = ReplayBuffer(args.buffer_size, env.observation_space.shape, env.observation_space.dtype, device)
+
+    def update(data):
+        """One gradient step of the Q-network."""
+        loss, info = dqn_loss(q_network, target_network, data, args.gamma)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        return info
+
+    writer = SummaryWriter(f"runs/{run_name}")
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    print(f"run: runs/{run_name} (device {device}, {torch.get_num_threads()} threads)")
+    try:
+        obs, _ = env.reset(seed=args.seed)
+        episodic_return, episodic_length, last_return = 0.0, 0, float("nan")
+        gradient_steps = 0
+        start_time = time.time()
+        for global_step in range(1, args.total_timesteps + 1):
+            epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps,
+                                      global_step)
+            if random.random() < epsilon:
+                action = env.action_space.sample()
+            else:
+                with torch.no_grad():
+                    q_values = q_network(torch.as_tensor(obs, device=device)[None].float())
+                action = q_values.argmax(1).item()  # the environment needs the action on the host
+
+            obs, reward, episode_over = collect_step(env, obs, action, rb)
+            episodic_return, episodic_length = episodic_return + reward, episodic_length + 1
+            if episode_over:
+                writer.add_scalar("charts/episodic_return", episodic_return, global_step)
+                writer.add_scalar("charts/episodic_length", episodic_length, global_step)
+                last_return, episodic_return, episodic_length = episodic_return, 0.0, 0
+
+            if global_step >= args.learning_starts and global_step % args.train_frequency == 0:
+                data = rb.sample(args.batch_size)
+                info = update(data)
+                gradient_steps += 1
+                if gradient_steps % args.target_every == 0:  # hard copy every target_every gradient steps
+                    with torch.no_grad():
+                        for param, target_param in zip(q_network.parameters(), target_network.parameters()):
+                            target_param.copy_(param)
+                if global_step % args.log_every == 0:  # the only steps that read values back from the device
+                    info["losses/bellman_error"] = bellman_error(q_network, data, args.gamma)
+                    for tag, value in info.items():
+                        writer.add_scalar(tag, value.item(), global_step)
+
+            if global_step % args.log_every == 0:
+                sps = int(global_step / (time.time() - start_time))
+                writer.add_scalar("charts/SPS", sps, global_step)
+                if global_step % (5 * args.log_every) == 0:
+                    print(f"step={global_step} return={last_return:.1f} SPS={sps}", flush=True)
+            if args.eval_every > 0 and global_step % args.eval_every == 0:
+                eval_return = evaluate(q_network, eval_env, args.eval_episodes, device)
+                writer.add_scalar("eval/episodic_return", eval_return, global_step)
+                print(f"step={global_step} eval_return={eval_return:.1f}", flush=True)
+
+        if args.save_model:
+            path = f"runs/{run_name}/model.pt"
+            torch.save({"q_network": q_network.state_dict()}, path)
+            print(f"model saved to {path}")
+    finally:  # an interrupted run keeps everything it has logged
+        writer.close()
+        env.close()
+        eval_env.close()
