@@ -29,8 +29,8 @@ def _run(script, *args, cwd, timeout=600):
 
 @pytest.fixture
 def run_script(tmp_path):
-    """`run_script("sac.py", "--total-timesteps", 100)` runs in a fresh folder; returns CompletedProcess."""
-    return lambda script, *args, timeout=600: _run(script, *args, cwd=tmp_path, timeout=timeout)
+    """`run_script("sac.py", "--total-timesteps", 100)` runs in tmp_path (or `cwd=`); returns CompletedProcess."""
+    return lambda script, *args, cwd=None, timeout=600: _run(script, *args, cwd=cwd or tmp_path, timeout=timeout)
 
 
 def read_scalars(run_dir):
