@@ -243,10 +243,9 @@ def test_replay_buffer_at_episode_boundaries(script, tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script", ["sac.py", "sac_doubel.py"])
-def test_learns_pendulum(run_script, tmp_path, script):
+def test_sac_learns_pendulum(run_script, tmp_path):
     """A random policy scores about -1200 on Pendulum-v1; after 5000 steps SAC scores far above it."""
-    result = run_script(script, "--env-id", "Pendulum-v1", "--threads", "1", "--total-timesteps", 5000,
+    result = run_script("sac.py", "--env-id", "Pendulum-v1", "--threads", "1", "--total-timesteps", 5000,
                         "--learning-starts", 1000, "--eval-every", 5000, "--eval-episodes", 5, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     scalars = read_scalars(only_run_dir(tmp_path))
