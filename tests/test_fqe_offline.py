@@ -1,0 +1,270 @@
+"""fqe_offline.py: learning on a finite MDP with an exact Q^pi, the logged errors, gradient masking, bad input."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT, only_run_dir, read_scalars
+
+import fqe_offline as fo
+
+TINY = ROOT / "datasets" / "tiny_chain.npz"
+JSON_KEYS = {
+    "dataset", "algo", "target_every", "lam", "seed", "steps", "bellman_error", "true_error",
+    "final_bellman_error", "final_true_error", "wall_s",
+}  # fmt: skip
+
+
+def load(path):
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def numpy_errors(model_path, data, algo):
+    """Squared Bellman error and squared distance to q_true of the saved network, recomputed in float64 numpy."""
+    sd = torch.load(model_path, weights_only=True)
+    w = {k: v.double().numpy() for k, v in sd["critic"].items()}
+    aux = {k: v.double().numpy() for k, v in sd["aux"].items()}
+
+    def q(s, a):
+        x = np.concatenate([s, a], axis=1).astype(np.float64)
+        for i in (0, 2, 4):
+            x = np.maximum(x @ w[f"phi.{i}.weight"].T + w[f"phi.{i}.bias"], 0.0)
+        if algo == "tts":
+            return x @ aux["fast_head.weight"][0] + aux["fast_head.bias"][0]
+        return x @ w["head.weight"][0] + w["head.bias"][0]
+
+    q_sa = q(data["observations"], data["actions"])
+    q_next = q(data["next_observations"], data["next_actions"])
+    target = data["rewards"] + float(data["gamma"]) * (1 - data["terminals"]) * q_next
+    return np.mean((target - q_sa) ** 2), np.mean((q_sa - data["q_true"]) ** 2)
+
+
+def test_tiny_chain_q_true_is_the_fixed_point():
+    """The committed tiny dataset's q_true solves Q = r + gamma (1-d) Q(s', pi(s')) exactly."""
+    d = load(TINY)
+    rows = {(tuple(o), tuple(a)): q for o, a, q in zip(d["observations"], d["actions"], d["q_true"])}
+    for o2, a2, r, t, q in zip(d["next_observations"], d["next_actions"], d["rewards"], d["terminals"], d["q_true"]):
+        q_next = 0.0 if t else rows[(tuple(o2), tuple(a2))]
+        assert q == pytest.approx(r + float(d["gamma"]) * q_next, abs=1e-5)
+    assert 0 < d["terminals"].sum() < len(d["terminals"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["fqe", "doubel", "brm"])
+def test_learns_true_q_and_logs_exact_errors(algo, run_script, tmp_path):
+    """On the tiny chain, distance to Q^pi goes near zero; logged errors equal a numpy recomputation."""
+    out = tmp_path / "out.json"
+    args = ["--dataset", TINY, "--algo", algo, "--num-steps", 1200, "--lr", 1e-3, "--batch-size", 32]
+    p = run_script("fqe_offline.py", *args, "--eval-every", 50, "--out-json", out, "--save-model", "--threads", 1)
+    assert p.returncode == 0, p.stderr
+    j = json.loads(out.read_text())
+    assert set(j) == JSON_KEYS
+    assert j["steps"] == list(range(0, 1201, 50))
+    assert (j["algo"], j["target_every"], j["lam"], j["seed"]) == (algo, 1, 1.0, 1)
+    te = j["true_error"]
+    assert te[0] > 10  # an untrained network is far from Q^pi (values up to 8)
+    assert j["final_true_error"] == te[-1] < 0.01 * te[0]
+    assert min(te[len(te) // 2 :]) < 1e-2
+    # the logged numbers are the whole-dataset errors of the final network
+    run = only_run_dir(tmp_path)
+    be, te_np = numpy_errors(run / "model.pt", load(TINY), algo)
+    assert j["final_bellman_error"] == pytest.approx(be, rel=1e-3, abs=1e-6)
+    assert j["final_true_error"] == pytest.approx(te_np, rel=1e-3, abs=1e-6)
+    scalars = read_scalars(run)
+    assert [s for s, _ in scalars["eval/true_error"]] == j["steps"]
+    np.testing.assert_allclose([v for _, v in scalars["eval/true_error"]], te, rtol=1e-6)
+    np.testing.assert_allclose([v for _, v in scalars["eval/bellman_error"]], j["bellman_error"], rtol=1e-6)
+    assert any(k.startswith("losses/") for k in scalars)
+
+
+@pytest.mark.parametrize("algo, target_every", [("tts", 1), ("bc", 20)])
+def test_other_algos_log_exact_errors(algo, target_every, run_script, tmp_path):
+    """TTS (prediction = fast head) and BC with a target network: logged errors equal the numpy recomputation."""
+    out = tmp_path / "out.json"
+    args = ["--dataset", TINY, "--algo", algo, "--target-every", target_every, "--num-steps", 20, "--eval-every", 10]
+    p = run_script("fqe_offline.py", *args, "--out-json", out, "--save-model")
+    assert p.returncode == 0, p.stderr
+    j = json.loads(out.read_text())
+    assert j["steps"] == [0, 10, 20] and j["target_every"] == target_every
+    be, te = numpy_errors(only_run_dir(tmp_path) / "model.pt", load(TINY), algo)
+    assert j["final_bellman_error"] == pytest.approx(be, rel=1e-5)
+    assert j["final_true_error"] == pytest.approx(te, rel=1e-5)
+
+
+# ---------------------------------------------------------------- gradients
+
+
+def setup(algo, seed=0, n=16, obs_dim=5, act_dim=2):
+    torch.manual_seed(seed)
+    critic, aux = fo.QNetwork(obs_dim, act_dim), fo.AuxModels(algo)
+    g = torch.Generator().manual_seed(seed + 1)
+    batch = (
+        torch.randn(n, obs_dim, generator=g), torch.randn(n, act_dim, generator=g), torch.rand(n, generator=g),
+        torch.randn(n, obs_dim, generator=g), torch.randn(n, act_dim, generator=g),
+        (torch.rand(n, generator=g) < 0.25).float(),
+    )  # fmt: skip
+    return critic, aux, batch
+
+
+def grads(loss, params):
+    gs = torch.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+    return [torch.zeros_like(p) if g is None else g for p, g in zip(params, gs)]
+
+
+def full_residual(critic, batch, gamma):
+    """r + gamma (1-d) Q(s',a') - Q(s,a) with nothing detached, through the same one-pass forward."""
+    s, a, r, s2, a2, d = batch
+    feat = critic.features(torch.cat([s, s2]), torch.cat([a, a2]))
+    q = critic.head(feat).squeeze(-1)
+    return r + gamma * (1 - d) * q[len(s) :] - q[: len(s)]
+
+
+def test_doubel_term_reaches_theta_only():
+    critic, aux, batch = setup("doubel")
+    gamma, lam = 0.9, 0.7
+    phi, head = list(critic.phi.parameters()), list(critic.head.parameters())
+    parts = fo.compute_losses("doubel", critic, None, aux, batch, gamma, lam)
+    g_res_head = grads(parts["doubel_loss"], head)
+    assert all(torch.count_nonzero(g) == 0 for g in g_res_head)  # (w, b) get exactly zero from the DouBel term
+    # theta gets exactly the gradient of the same residual computed with an un-detached head
+    g_res_phi = grads(parts["doubel_loss"], phi)
+    g_full_phi = grads((full_residual(critic, batch, gamma) ** 2).mean(), phi)
+    for g1, g2 in zip(g_res_phi, g_full_phi):
+        assert torch.count_nonzero(g1) > 0
+        torch.testing.assert_close(g1, g2, rtol=1e-6, atol=1e-9)
+    # adding the DouBel term leaves the FQE term's gradient as it is: head exactly, theta additively
+    g_tot = grads(parts["loss"], phi + head)
+    g_fqe = grads(parts["qf_loss"], phi + head)
+    for gt, gf in zip(g_tot[len(phi) :], g_fqe[len(phi) :]):
+        assert torch.equal(gt, gf)
+    for gt, gf, gr in zip(g_tot[: len(phi)], g_fqe[: len(phi)], g_res_phi):
+        torch.testing.assert_close(gt, gf + lam * gr, rtol=1e-5, atol=1e-8)
+    # and the FQE term is plain FQE: (Q(s,a) - T)^2 with T from the detached network
+    fqe_only = fo.compute_losses("fqe", critic, None, aux, batch, gamma, lam)
+    assert torch.equal(fqe_only["loss"], parts["qf_loss"])
+
+
+def test_fqe_target_has_no_gradient():
+    """FQE's gradient is (Q(s,a) - T) dQ(s,a): nothing flows through Q(s',a'), with or without a target network."""
+    critic, aux, batch = setup("fqe")
+    s, a, r, s2, a2, d = batch
+    params = list(critic.parameters())
+    with torch.no_grad():
+        target = r + 0.9 * (1 - d) * critic(s2, a2)
+    expected = grads(((critic(s, a) - target) ** 2).mean(), params)
+    for targ in (None, __import__("copy").deepcopy(critic)):
+        got = grads(fo.compute_losses("fqe", critic, targ, aux, batch, 0.9, 1.0)["loss"], params)
+        for g1, g2 in zip(got, expected):
+            torch.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-8)
+
+
+def test_brm_gets_the_full_gradient():
+    critic, aux, batch = setup("brm")
+    params = list(critic.parameters())
+    loss = fo.compute_losses("brm", critic, None, aux, batch, 0.9, 1.0)["loss"]
+    g = grads(loss, params)
+    g_full = grads((full_residual(critic, batch, 0.9) ** 2).mean(), params)
+    for g1, g2 in zip(g, g_full):
+        assert torch.count_nonzero(g1) > 0  # every parameter, the head included
+        torch.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-7)
+    # ... and through Q(s',a') too: the semi-gradient (next value detached) is different
+    s, a, r, s2, a2, d = batch
+    semi = ((r + 0.9 * (1 - d) * critic(s2, a2).detach() - critic(s, a)) ** 2).mean()
+    assert not torch.allclose(grads(semi, params)[0], g[0])
+
+
+def test_tts_fast_head_is_10x_faster_and_feature_free():
+    critic, aux, batch = setup("tts")
+    lr = 1e-3
+    opts = fo.make_optimizers("tts", critic, aux, lr)
+    assert [o.param_groups[0]["lr"] for o in opts] == [lr, 10 * lr]
+    parts = fo.compute_losses("tts", critic, None, aux, batch, 0.9, 1.0)
+    crit_params, fast = list(critic.parameters()), list(aux.parameters())
+    assert all(torch.count_nonzero(g) == 0 for g in grads(parts["fast_loss"], crit_params))  # features: none
+    assert all(torch.count_nonzero(g) > 0 for g in grads(parts["fast_loss"], fast))
+    assert all(torch.count_nonzero(g) == 0 for g in grads(parts["slow_loss"], fast))
+    assert all(torch.count_nonzero(g) > 0 for g in grads(parts["slow_loss"], crit_params))
+    # one Adam step moves each weight by about lr * sign(grad): the fast head by 10 lr, the slow head by lr
+    before_fast, before_head = aux.fast_head.weight.detach().clone(), critic.head.weight.detach().clone()
+    for o in opts:
+        o.zero_grad()
+    parts["loss"].backward()
+    for o in opts:
+        o.step()
+    step_fast = (aux.fast_head.weight.detach() - before_fast).abs().median()
+    step_slow = (critic.head.weight.detach() - before_head).abs().median()
+    assert step_fast == pytest.approx(10 * lr, rel=1e-3) and step_slow == pytest.approx(lr, rel=1e-3)
+    # the prediction is phi . w of the fast head
+    s, a = batch[0], batch[1]
+    torch.testing.assert_close(fo.predict("tts", critic, aux, s, a), aux.fast_head(critic.features(s, a)).squeeze(-1))
+
+
+def test_bc_models_get_their_gradient_and_the_head_does_not():
+    critic, aux, batch = setup("bc")
+    parts = fo.compute_losses("bc", critic, None, aux, batch, 0.9, 1.0)
+    assert all(torch.count_nonzero(g) == 0 for g in grads(parts["bc_loss"], list(critic.head.parameters())))
+    assert all(torch.count_nonzero(g) > 0 for g in grads(parts["bc_loss"], list(aux.parameters())))
+    assert all(torch.count_nonzero(g) > 0 for g in grads(parts["bc_loss"], list(critic.phi.parameters())))
+
+
+# ---------------------------------------------------------------- bad input
+
+
+def write_bad(tmp_path, **changes):
+    d = load(TINY)
+    for k, v in changes.items():
+        if v is None:
+            del d[k]
+        else:
+            d[k] = v
+    path = tmp_path / "bad.npz"
+    np.savez(path, **d)
+    return path
+
+
+BAD = {
+    "missing key": ({"q_true": None}, "no key 'q_true'"),
+    "wrong shape": ({"rewards": np.zeros((18, 1), np.float32)}, "'rewards' must have 1 dimension"),
+    "N mismatch": ({"q_true": np.zeros(17, np.float32)}, "N mismatch"),
+    "next shape": ({"next_actions": np.zeros((18, 2), np.float32)}, "must equal 'actions'"),
+    "NaN": ({"observations": np.full((18, 10), np.nan, np.float32)}, "non-finite"),
+    "dtype": ({"terminals": np.zeros(18, np.int64)}, "floating point"),
+    "gamma": ({"gamma": np.float32(1.5)}, "'gamma'"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_dataset_is_one_clear_line(case, tmp_path, capsys):
+    changes, expected = BAD[case]
+    with pytest.raises(SystemExit) as e:
+        fo.load_dataset(str(write_bad(tmp_path, **changes)))
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fqe_offline.py: error: ") and expected in err[0], err
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--dataset", "NAN"], "non-finite"),
+        (["--dataset", "MISSING"], "no key 'terminals'"),
+        (["--lam", "-1"], "--lam"),
+        (["--target-every", "0"], "--target-every"),
+    ],
+)
+def test_bad_input_exits_2_before_any_work(args, expected, run_script, tmp_path):
+    if args[1] == "NAN":
+        args = ["--dataset", write_bad(tmp_path, rewards=np.full(18, np.inf, np.float32))]
+    elif args[1] == "MISSING":
+        args = ["--dataset", write_bad(tmp_path, terminals=None)]
+    else:
+        args = ["--dataset", TINY, *args]
+    p = run_script("fqe_offline.py", *args)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fqe_offline.py: error:") and expected in lines[0], p.stderr
+    assert "Traceback" not in p.stderr
+    assert not (Path(tmp_path) / "runs").exists()  # stopped before any work
