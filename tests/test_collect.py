@@ -1,0 +1,113 @@
+"""datasets/collect.py: exact q_true on scripted rollouts (terminations, the max-length cut, extra steps)."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+spec = importlib.util.spec_from_file_location("collect", ROOT / "datasets" / "collect.py")
+collect = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(collect)
+
+GAMMA = 0.9
+
+
+class ScriptedEnv:
+    """Deterministic env: obs = [t, reset seed], reward r_t = rewards[t], terminates after `terminate_at` steps."""
+
+    def __init__(self, rewards, terminate_at=None):
+        self.rewards, self.terminate_at = rewards, terminate_at
+
+    def reset(self, seed=None):
+        self.t, self.seed = 0, float(seed)
+        return np.array([0.0, self.seed], dtype=np.float32), {}
+
+    def step(self, action):
+        r = self.rewards[self.t]
+        self.t += 1
+        terminated = self.terminate_at is not None and self.t >= self.terminate_at
+        return np.array([float(self.t), self.seed], dtype=np.float32), r, terminated, False, {}
+
+
+def policy(obs):
+    return np.array([0.5 * obs[0] - 1.0], dtype=np.float32)
+
+
+def independent_q(rewards, start, end):
+    """sum_{k=start}^{end-1} gamma^(k-start) r_k, term by term."""
+    return sum(GAMMA ** (k - start) * rewards[k] for k in range(start, end))
+
+
+REWARDS = np.random.default_rng(0).uniform(-1, 2, size=100).round(3)
+
+
+def test_discounted_returns():
+    q = collect.discounted_returns(REWARDS[:30], GAMMA)
+    np.testing.assert_allclose(q, [independent_q(REWARDS, t, 30) for t in range(30)], rtol=1e-12)
+
+
+def test_termination_ends_the_return():
+    env = ScriptedEnv(REWARDS, terminate_at=7)
+    data, ret, _ = collect.rollout_trajectory(env, policy, seed=3, max_len=10, extra_steps=20, gamma=GAMMA)
+    assert len(data["rewards"]) == 7
+    np.testing.assert_array_equal(data["terminals"], [0, 0, 0, 0, 0, 0, 1])
+    np.testing.assert_allclose(data["q_true"], [independent_q(REWARDS, t, 7) for t in range(7)], rtol=1e-5)
+    assert ret == pytest.approx(REWARDS[:7].sum(), rel=1e-5)
+
+
+def test_cut_at_max_len_adds_the_unstored_extra_steps():
+    env = ScriptedEnv(REWARDS)
+    data, ret, _ = collect.rollout_trajectory(env, policy, seed=3, max_len=10, extra_steps=20, gamma=GAMMA)
+    assert len(data["rewards"]) == 10 and data["terminals"].sum() == 0  # the cut is no termination
+    # q_true of the stored steps includes the 20 unstored ones: exact up to gamma^(30 - t)
+    np.testing.assert_allclose(data["q_true"], [independent_q(REWARDS, t, 30) for t in range(10)], rtol=1e-5)
+    assert not np.allclose(data["q_true"], [independent_q(REWARDS, t, 10) for t in range(10)], rtol=1e-3)
+    assert ret == pytest.approx(REWARDS[:10].sum(), rel=1e-5)  # the return is the stored part's
+    # s' of the last stored step is the real observation after step 10, and a' = pi(s')
+    np.testing.assert_array_equal(data["next_observations"][-1], [10.0, 3.0])
+    np.testing.assert_array_equal(data["next_actions"], [policy(o) for o in data["next_observations"]])
+    np.testing.assert_array_equal(data["observations"][1:], data["next_observations"][:-1])
+
+
+def test_termination_during_the_extra_steps():
+    env = ScriptedEnv(REWARDS, terminate_at=15)
+    data, _, _ = collect.rollout_trajectory(env, policy, seed=0, max_len=10, extra_steps=20, gamma=GAMMA)
+    assert len(data["rewards"]) == 10 and data["terminals"].sum() == 0
+    np.testing.assert_allclose(data["q_true"], [independent_q(REWARDS, t, 15) for t in range(10)], rtol=1e-5)
+
+
+def test_termination_exactly_at_the_cut():
+    env = ScriptedEnv(REWARDS, terminate_at=10)
+    data, _, _ = collect.rollout_trajectory(env, policy, seed=0, max_len=10, extra_steps=20, gamma=GAMMA)
+    assert data["terminals"][-1] == 1
+    np.testing.assert_allclose(data["q_true"], [independent_q(REWARDS, t, 10) for t in range(10)], rtol=1e-5)
+
+
+def test_dataset_is_whole_trajectories_then_a_cut_one():
+    env = ScriptedEnv(REWARDS, terminate_at=7)
+    data, returns = collect.make_dataset(env, policy, 17, max_len=10, extra_steps=20, gamma=GAMMA, seed=5)
+    assert len(data["rewards"]) == 17 and len(returns) == 3  # 7 + 7 + 3 of a third trajectory
+    np.testing.assert_array_equal(data["terminals"].nonzero()[0], [6, 13])
+    expected = [independent_q(REWARDS, t, 7) for t in range(7)] * 2 + [independent_q(REWARDS, t, 7) for t in range(3)]
+    np.testing.assert_allclose(data["q_true"], expected, rtol=1e-5)  # the cut trajectory's q_true stays exact
+    np.testing.assert_array_equal(data["observations"][:, 1], [5] * 7 + [6] * 7 + [7] * 3)  # one reset seed each
+    for k in ("observations", "actions", "rewards", "next_observations", "next_actions", "terminals", "q_true"):
+        assert data[k].dtype == np.float32 and data[k].shape[0] == 17
+
+
+def test_pick_snapshots():
+    assert collect.pick_snapshots([100, 900, 1500, 2100, 3000, 2500], (1000, 2000)) == [1, 3, 4]
+
+
+def test_deterministic_policy_is_the_actor_mean_on_normalised_obs():
+    torch.manual_seed(0)
+    agent = collect.Agent(4, 2)
+    mean, var = np.array([1.0, -2.0, 0.5, 0.0]), np.array([4.0, 1.0, 0.25, 9.0])
+    low, high = np.full(2, -1.0, np.float32), np.full(2, 1.0, np.float32)
+    pol = collect.deterministic_policy(agent.actor_mean, mean, var, low, high)
+    obs = np.array([3.0, 0.0, -1.0, 2.0])
+    x = torch.as_tensor(np.clip((obs - mean) / np.sqrt(var + 1e-8), -10, 10), dtype=torch.float32)
+    expected = agent.actor_mean(x).detach().clamp(-1, 1).numpy()
+    np.testing.assert_allclose(pol(obs), expected, rtol=1e-5, atol=1e-6)
