@@ -80,7 +80,8 @@ def register_minatar():
     import minatar.gym
 
     logging.disable(logging.NOTSET)
-    minatar.gym.register_envs()
+    if "MinAtar/Breakout-v1" not in gym.registry:  # once per process
+        minatar.gym.register_envs()
 
 
 def check_args(args):
@@ -163,19 +164,6 @@ class ReplayBuffer:
         idx = torch.randint(0, len(self), (batch_size,), device=self.device)
         return Batch(self.observations[idx].float(), self.actions[idx], self.next_observations[idx].float(),
                      self.rewards[idx], self.dones[idx])
-
-
-def collect_step(env, obs, action, rb):
-    """Take one environment step from obs and store it; returns (the observation to act from, r, episode over).
-
-    s' is the real next observation even when the episode is truncated; d = 1 only on termination. The reset is
-    manual, so no transition that crosses two episodes ever reaches the buffer.
-    """
-    next_obs, reward, terminated, truncated, _ = env.step(action)
-    rb.add(obs, next_obs, action, reward, terminated)
-    if terminated or truncated:
-        next_obs, _ = env.reset()
-    return next_obs, float(reward), terminated or truncated
 
 
 def dqn_loss(q_network, target_network, data, gamma):
@@ -272,12 +260,17 @@ if __name__ == "__main__":
                     q_values = q_network(torch.as_tensor(obs, device=device)[None].float())
                 action = q_values.argmax(1).item()  # the environment needs the action on the host
 
-            obs, reward, episode_over = collect_step(env, obs, action, rb)
-            episodic_return, episodic_length = episodic_return + reward, episodic_length + 1
-            if episode_over:
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            # s' is the real next observation even when the episode is truncated; d = 1 only on termination
+            rb.add(obs, next_obs, action, reward, terminated)
+            episodic_return, episodic_length = episodic_return + float(reward), episodic_length + 1
+            obs = next_obs
+            if terminated or truncated:
+                # a manual reset: no transition that crosses two episodes ever reaches the buffer
                 writer.add_scalar("charts/episodic_return", episodic_return, global_step)
                 writer.add_scalar("charts/episodic_length", episodic_length, global_step)
                 last_return, episodic_return, episodic_length = episodic_return, 0.0, 0
+                obs, _ = env.reset()
 
             if global_step >= args.learning_starts and global_step % args.train_frequency == 0:
                 data = rb.sample(args.batch_size)

@@ -82,7 +82,8 @@ def register_minatar():
     import minatar.gym
 
     logging.disable(logging.NOTSET)
-    minatar.gym.register_envs()
+    if "MinAtar/Breakout-v1" not in gym.registry:  # once per process
+        minatar.gym.register_envs()
 
 
 def check_args(args):
@@ -169,19 +170,6 @@ class ReplayBuffer:
                      self.rewards[idx], self.dones[idx])
 
 
-def collect_step(env, obs, action, rb):
-    """Take one environment step from obs and store it; returns (the observation to act from, r, episode over).
-
-    s' is the real next observation even when the episode is truncated; d = 1 only on termination. The reset is
-    manual, so no transition that crosses two episodes ever reaches the buffer.
-    """
-    next_obs, reward, terminated, truncated, _ = env.step(action)
-    rb.add(obs, next_obs, action, reward, terminated)
-    if terminated or truncated:
-        next_obs, _ = env.reset()
-    return next_obs, float(reward), terminated or truncated
-
-
 def dqn_loss(q_network, target_network, data, gamma, lam):
     """The FQE loss of DQN, (Q(s,a) - T)^2, plus lam R^2 (Alg. 2). Returns (the loss, the scalars to log)."""
     with torch.no_grad():
@@ -196,8 +184,8 @@ def dqn_loss(q_network, target_network, data, gamma, lam):
     qm, qm_next = F.linear(feat, q_network.head.weight.detach(), q_network.head.bias.detach()).chunk(2)
     qm_sa = qm.gather(1, data.actions[:, None]).view(-1)  # Qm(s, a)
     residual = data.rewards + gamma * (1 - data.dones) * qm_next.max(1).values - qm_sa
-    doubel_loss = residual.pow(2).mean()
-    return qf_loss + lam * doubel_loss, {
+    doubel_loss = lam * residual.pow(2).mean()
+    return qf_loss + doubel_loss, {
         "losses/qf_loss": qf_loss,
         "losses/doubel_loss": doubel_loss,
         "losses/qf_values": q_sa.mean(),
@@ -284,12 +272,17 @@ if __name__ == "__main__":
                     q_values = q_network(torch.as_tensor(obs, device=device)[None].float())
                 action = q_values.argmax(1).item()  # the environment needs the action on the host
 
-            obs, reward, episode_over = collect_step(env, obs, action, rb)
-            episodic_return, episodic_length = episodic_return + reward, episodic_length + 1
-            if episode_over:
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            # s' is the real next observation even when the episode is truncated; d = 1 only on termination
+            rb.add(obs, next_obs, action, reward, terminated)
+            episodic_return, episodic_length = episodic_return + float(reward), episodic_length + 1
+            obs = next_obs
+            if terminated or truncated:
+                # a manual reset: no transition that crosses two episodes ever reaches the buffer
                 writer.add_scalar("charts/episodic_return", episodic_return, global_step)
                 writer.add_scalar("charts/episodic_length", episodic_length, global_step)
                 last_return, episodic_return, episodic_length = episodic_return, 0.0, 0
+                obs, _ = env.reset()
 
             if global_step >= args.learning_starts and global_step % args.train_frequency == 0:
                 data = rb.sample(args.batch_size)
