@@ -263,14 +263,8 @@ if __name__ == "__main__":
     rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
 
     def update(data):
-        """One gradient step of the temperature, the critics and the actor, in stable-baselines3's order."""
-        # temperature: alpha <- alpha - lr * grad of -log_alpha * (log pi(a|s) + target entropy)
-        actions_pi, log_pi = actor(data.observations)
-        alpha = log_alpha.exp().detach()
-        alpha_loss = -(log_alpha * (log_pi + target_entropy).detach()).mean()
-        a_optimizer.zero_grad()
-        alpha_loss.backward()
-        a_optimizer.step()
+        """One gradient step of the critics, then of the actor and the temperature."""
+        alpha = log_alpha.exp().detach()  # the temperature before this step's update, as in stable-baselines3
 
         # soft target, shared by both critics: T = r + gamma (1-d) (min_j Qtarg_j(s',a') - alpha log pi(a'|s'))
         with torch.no_grad():
@@ -286,12 +280,18 @@ if __name__ == "__main__":
         qf_loss.backward()
         q_optimizer.step()
 
-        # actor: minimise alpha log pi(a|s) - min_j Q_j(s, a), a ~ pi(.|s); only the actor's weights get gradients
+        # actor: minimise alpha log pi(a|s) - min_j Q_j(s, a), a ~ pi(.|s), through the updated critics;
+        # temperature: minimise -log_alpha (log pi(a|s) + target entropy). The two losses share no parameter, so
+        # one backward serves both, and only the actor and log_alpha receive gradients (not the critics)
+        actions_pi, log_pi = actor(data.observations)
         qf_pi = torch.min(qf1(data.observations, actions_pi), qf2(data.observations, actions_pi)).view(-1)
         actor_loss = (alpha * log_pi - qf_pi).mean()
+        alpha_loss = -(log_alpha * (log_pi + target_entropy).detach()).mean()
         actor_optimizer.zero_grad()
-        actor_loss.backward(inputs=list(actor.parameters()))
+        a_optimizer.zero_grad()
+        (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
         actor_optimizer.step()
+        a_optimizer.step()
         return {
             "losses/qf_loss": qf_loss / 2,
             "losses/qf_values": qf1_a_values.mean(),
