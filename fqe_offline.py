@@ -182,12 +182,18 @@ def compute_losses(algo, critic, critic_targ, aux, batch, gamma, lam):
     """{"loss": the tensor to backpropagate, and its parts} for one mini-batch (Sec. 6.1; DESIGN.md section 5).
 
     `critic_targ` is the target network, or None for `--target-every 1` (the target is then the current network,
-    detached). (s,a) and (s',a') go through the hidden layers in ONE forward pass.
+    detached). Where the gradient flows through both, (s,a) and (s',a') go through the hidden layers in ONE pass.
     """
     s, a, r, s2, a2, d = batch
     n = s.shape[0]
-    feat = critic.features(torch.cat([s, s2]), torch.cat([a, a2]))
-    feat_sa, feat_next = feat[:n], feat[n:]
+    if algo in ("doubel", "brm", "tts"):
+        # the loss differentiates through both phi(s,a) and phi(s',a'): one forward pass of the concatenated batch
+        feat = critic.features(torch.cat([s, s2]), torch.cat([a, a2]))
+        feat_sa, feat_next = feat[:n], feat[n:]
+    else:
+        # fqe / bc: only phi(s,a) is differentiated; (s',a') goes through the target (or the detached current)
+        # network below, without a graph, so the backward pass does not pay for a half batch of zero gradients
+        feat_sa, feat_next = critic.features(s, a), None
     q_sa = critic.head(feat_sa).squeeze(-1)
     discount = gamma * (1.0 - d)
     out = {"qf_values": q_sa.detach().mean()}
@@ -215,13 +221,11 @@ def compute_losses(algo, critic, critic_targ, aux, batch, gamma, lam):
 
     # FQE target T = r + gamma (1-d) Qtarg(s',a')
     with torch.no_grad():
-        if critic_targ is None:
-            feat_targ_next = feat_next.detach()
-            q_targ_next = critic.head(feat_targ_next).squeeze(-1)
-        else:
-            feat_targ_next = critic_targ.features(s2, a2)
-            q_targ_next = critic_targ.head(feat_targ_next).squeeze(-1)
-        target = r + discount * q_targ_next
+        net_targ = critic if critic_targ is None else critic_targ
+        feat_targ_next = feat_next.detach() if (feat_next is not None and critic_targ is None) else None
+        if feat_targ_next is None:
+            feat_targ_next = net_targ.features(s2, a2)
+        target = r + discount * net_targ.head(feat_targ_next).squeeze(-1)
     out["qf_loss"] = ((q_sa - target) ** 2).mean()
     out["loss"] = out["qf_loss"]
 
