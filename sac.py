@@ -11,6 +11,7 @@ The baseline of "Why not both? Combining Bellman losses in deep reinforcement le
 
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -303,7 +304,8 @@ if __name__ == "__main__":
     if args.compile:
         update = torch.compile(update)
 
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(f"runs/{run_name}", flush_secs=10)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))  # run the `finally` below on kill
     table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     print(f"run: runs/{run_name} (device {device}, {torch.get_num_threads()} threads)")

@@ -12,6 +12,7 @@ bias of the residual is ignored here (Sec. 4.1); sac_doubel_nb.py corrects it.
 
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -324,7 +325,8 @@ if __name__ == "__main__":
     if args.compile:
         update = torch.compile(update)
 
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(f"runs/{run_name}", flush_secs=10)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))  # run the `finally` below on kill
     table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     print(f"run: runs/{run_name} (device {device}, {torch.get_num_threads()} threads)")
