@@ -111,3 +111,29 @@ def test_deterministic_policy_is_the_actor_mean_on_normalised_obs():
     x = torch.as_tensor(np.clip((obs - mean) / np.sqrt(var + 1e-8), -10, 10), dtype=torch.float32)
     expected = agent.actor_mean(x).detach().clamp(-1, 1).numpy()
     np.testing.assert_allclose(pol(obs), expected, rtol=1e-5, atol=1e-6)
+
+
+COMMITTED = sorted((ROOT / "datasets").glob("[A-Z]*.[0-9].npz"))
+
+
+@pytest.mark.parametrize("path", COMMITTED, ids=[p.stem for p in COMMITTED])
+def test_committed_dataset_is_consistent(path):
+    """Format of DESIGN.md section 5, and q_true[t] = r[t] + gamma q_true[t+1] along every stored trajectory."""
+    with np.load(path, allow_pickle=False) as f:
+        d = {k: f[k] for k in f.files}
+    n = len(d["rewards"])
+    assert n == 5000 and d["observations"].ndim == 2 and d["actions"].ndim == 2
+    for k in ("observations", "actions", "rewards", "next_observations", "next_actions", "terminals", "q_true"):
+        assert d[k].dtype == np.float32 and d[k].shape[0] == n and np.isfinite(d[k]).all(), k
+    assert str(d["env_id"]).startswith(path.stem.split(".")[0]) and float(d["gamma"]) == pytest.approx(0.99)
+    gamma = float(d["gamma"])
+    # consecutive rows of one trajectory: s'_t = s_{t+1}; there q_true chains exactly (float32 rounding aside)
+    same = np.all(d["next_observations"][:-1] == d["observations"][1:], axis=1) & (d["terminals"][:-1] == 0)
+    assert same.sum() > 0.9 * n
+    lhs, rhs = d["q_true"][:-1][same], d["rewards"][:-1][same] + gamma * d["q_true"][1:][same]
+    np.testing.assert_allclose(lhs, rhs, rtol=1e-4, atol=1e-2)
+    # a terminal transition's q_true is its reward alone
+    term = d["terminals"] == 1
+    np.testing.assert_allclose(d["q_true"][term], d["rewards"][term], rtol=1e-6)
+    # the policy is deterministic: a' at s'_t is the action taken at s_{t+1}
+    np.testing.assert_array_equal(d["next_actions"][:-1][same], d["actions"][1:][same])
