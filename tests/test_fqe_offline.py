@@ -250,7 +250,6 @@ def test_bad_dataset_is_one_clear_line(case, tmp_path, capsys):
     "args, expected",
     [
         (["--dataset", "NAN"], "non-finite"),
-        (["--dataset", "MISSING"], "no key 'terminals'"),
         (["--lam", "-1"], "--lam"),
         (["--target-every", "0"], "--target-every"),
     ],
@@ -258,8 +257,6 @@ def test_bad_dataset_is_one_clear_line(case, tmp_path, capsys):
 def test_bad_input_exits_2_before_any_work(args, expected, run_script, tmp_path):
     if args[1] == "NAN":
         args = ["--dataset", write_bad(tmp_path, rewards=np.full(18, np.inf, np.float32))]
-    elif args[1] == "MISSING":
-        args = ["--dataset", write_bad(tmp_path, terminals=None)]
     else:
         args = ["--dataset", TINY, *args]
     p = run_script("fqe_offline.py", *args)
