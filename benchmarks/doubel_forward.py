@@ -1,0 +1,99 @@
+"""DouBel needs phi_theta(s, a) and phi_theta(s', a'): one forward pass over the concatenated batch, or two?
+
+Times forward + backward of sac_doubel.py's critic loss for one critic, as written (two passes), against a
+variant that concatenates the batch and splits the features. The two are interleaved over many repetitions and
+the medians compared, so that a busy machine slows both alike. Writes benchmarks/results/doubel_forward.md.
+
+    python benchmarks/doubel_forward.py --threads 1
+"""
+
+import os
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+import tyro
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import sac_doubel  # noqa: E402  (the script's own critic and loss)
+
+
+@dataclass
+class Args:
+    threads: int = 1
+    """torch CPU threads"""
+    batch_size: int = 256
+    """minibatch size, as in the scripts"""
+    obs_dim: int = 11
+    """Hopper-v4's observation size"""
+    act_dim: int = 3
+    """Hopper-v4's action size"""
+    repeats: int = 30
+    """interleaved measurements of each variant"""
+    iters: int = 50
+    """forward + backward passes per measurement"""
+    out: str = str(ROOT / "benchmarks" / "results" / "doubel_forward.md")
+    """markdown file to write"""
+
+
+def one_pass_loss(qf, data, next_actions, next_log_pi, target, alpha, gamma, lam):
+    """sac_doubel.critic_loss with phi of (s, a) and (s', a') from one forward pass over the concatenated batch."""
+    feat_sa, feat_next = qf.features(torch.cat([data.observations, data.next_observations]),
+                                     torch.cat([data.actions, next_actions])).chunk(2)
+    q = qf.head(feat_sa).view(-1)
+    qf_loss = F.mse_loss(q, target)
+    w, b = qf.head.weight.detach(), qf.head.bias.detach()
+    q_masked = F.linear(feat_sa, w, b).view(-1)
+    v_next_masked = F.linear(feat_next, w, b).view(-1) - alpha * next_log_pi
+    residual = data.rewards + gamma * (1 - data.dones) * v_next_masked - q_masked
+    return qf_loss, lam * residual.pow(2).mean(), q
+
+
+def main(args):
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    n = args.batch_size
+    qf = sac_doubel.SoftQNetwork(args.obs_dim, args.act_dim)
+    data = sac_doubel.Batch(torch.randn(n, args.obs_dim), torch.randn(n, args.act_dim), torch.randn(n, args.obs_dim),
+                            torch.randn(n), torch.zeros(n))
+    next_actions, next_log_pi, target = torch.randn(n, args.act_dim), torch.randn(n), torch.randn(n)
+    variants = {"two passes (sac_doubel.py)": sac_doubel.critic_loss, "one concatenated pass": one_pass_loss}
+    a, b = (f(qf, data, next_actions, next_log_pi, target, 0.2, 0.99, 0.1) for f in variants.values())
+    torch.testing.assert_close(a[0] + a[1], b[0] + b[1])  # the same loss either way
+
+    def measure(loss_fn):
+        start = time.perf_counter()
+        for _ in range(args.iters):
+            qf.zero_grad()
+            qf_loss, doubel_loss, _ = loss_fn(qf, data, next_actions, next_log_pi, target, 0.2, 0.99, 0.1)
+            (qf_loss + doubel_loss).backward()
+        return (time.perf_counter() - start) / args.iters * 1e3
+
+    times = {name: [] for name in variants}
+    for fn in variants.values():
+        measure(fn)  # warm-up
+    for _ in range(args.repeats):
+        for name, fn in variants.items():
+            times[name].append(measure(fn))
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                            text=True).stdout.strip()
+    lines = ["# DouBel critic loss: one forward pass or two", "",
+             f"Command: `python benchmarks/doubel_forward.py {' '.join(sys.argv[1:])}`  ",
+             f"Commit `{commit}`, {os.cpu_count()} cores, {args.threads} torch thread(s), batch {n}, "
+             f"obs {args.obs_dim} + act {args.act_dim}, 2x256 critic; 1-minute load average "
+             f"{os.getloadavg()[0]:.2f}; median of {args.repeats} x {args.iters} forward+backward passes.", "",
+             "| variant | ms per forward+backward (median) |", "|---|---|"]
+    lines += [f"| {name} | {statistics.median(v):.3f} |" for name, v in times.items()]
+    text = "\n".join(lines) + "\n"
+    Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
