@@ -265,3 +265,13 @@ def test_bad_input_exits_2_before_any_work(args, expected, run_script, tmp_path)
     assert len(lines) == 1 and lines[0].startswith("fqe_offline.py: error:") and expected in lines[0], p.stderr
     assert "Traceback" not in p.stderr
     assert not (Path(tmp_path) / "runs").exists()  # stopped before any work
+
+
+def test_same_seed_same_numbers(run_script, tmp_path):
+    """On the CPU, one seed gives identical logged errors run after run."""
+    outs = [tmp_path / "a.json", tmp_path / "b.json"]
+    for out in outs:
+        p = run_script("fqe_offline.py", "--dataset", TINY, "--num-steps", 20, "--eval-every", 10, "--out-json", out)
+        assert p.returncode == 0, p.stderr
+    a, b = (json.loads(o.read_text()) for o in outs)
+    assert a["true_error"] == b["true_error"] and a["bellman_error"] == b["bellman_error"]
