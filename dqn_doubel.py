@@ -175,15 +175,16 @@ def dqn_loss(q_network, target_network, data, gamma, lam):
     with torch.no_grad():
         # T = r + gamma (1-d) max_a' Qtarg(s', a')
         target = data.rewards + gamma * (1 - data.dones) * target_network(data.next_observations).max(1).values
-    feat = q_network.features(torch.cat([data.observations, data.next_observations]))  # one pass for s and s'
-    feat_sa, feat_next = feat.chunk(2)  # phi_theta(s), phi_theta(s')
+    # phi_theta(s) and phi_theta(s') in one forward pass
+    feat_sa, feat_next = q_network.features(torch.cat([data.observations, data.next_observations])).chunk(2)
     q_sa = q_network.head(feat_sa).gather(1, data.actions[:, None]).view(-1)  # phi_theta(s) . w_a + b_a
     qf_loss = F.mse_loss(q_sa, target)
     # DouBel (Alg. 2, line 2): R = r + gamma (1-d) max_a' Qm(s',a') - Qm(s,a), where Qm reads the features with the
     # head detached, so R^2 trains theta through both Q(s,a) and max_a' Q(s',a'); (w, b) is learned by FQE alone
-    qm, qm_next = F.linear(feat, q_network.head.weight.detach(), q_network.head.bias.detach()).chunk(2)
-    qm_sa = qm.gather(1, data.actions[:, None]).view(-1)  # Qm(s, a)
-    residual = data.rewards + gamma * (1 - data.dones) * qm_next.max(1).values - qm_sa
+    w, b = q_network.head.weight.detach(), q_network.head.bias.detach()
+    qm_sa = F.linear(feat_sa, w, b).gather(1, data.actions[:, None]).view(-1)  # Qm(s, a)
+    qm_next = F.linear(feat_next, w, b).max(1).values  # max_a' Qm(s', a')
+    residual = data.rewards + gamma * (1 - data.dones) * qm_next - qm_sa
     doubel_loss = lam * residual.pow(2).mean()
     return qf_loss + doubel_loss, {
         "losses/qf_loss": qf_loss,
