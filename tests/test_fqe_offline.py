@@ -92,6 +92,11 @@ def test_other_algos_log_exact_errors(algo, target_every, run_script, tmp_path):
     be, te = numpy_errors(only_run_dir(tmp_path) / "model.pt", load(TINY), algo)
     assert j["final_bellman_error"] == pytest.approx(be, rel=1e-5)
     assert j["final_true_error"] == pytest.approx(te, rel=1e-5)
+    if algo == "bc":  # on the CPU one seed gives identical numbers run after run
+        again = tmp_path / "again.json"
+        assert run_script("fqe_offline.py", *args, "--out-json", again).returncode == 0
+        j2 = json.loads(again.read_text())
+        assert (j2["true_error"], j2["bellman_error"]) == (j["true_error"], j["bellman_error"])
 
 
 # ---------------------------------------------------------------- gradients
@@ -251,7 +256,6 @@ def test_bad_dataset_is_one_clear_line(case, tmp_path, capsys):
     [
         (["--dataset", "NAN"], "non-finite"),
         (["--lam", "-1"], "--lam"),
-        (["--target-every", "0"], "--target-every"),
     ],
 )
 def test_bad_input_exits_2_before_any_work(args, expected, run_script, tmp_path):
@@ -267,11 +271,14 @@ def test_bad_input_exits_2_before_any_work(args, expected, run_script, tmp_path)
     assert not (Path(tmp_path) / "runs").exists()  # stopped before any work
 
 
-def test_same_seed_same_numbers(run_script, tmp_path):
-    """On the CPU, one seed gives identical logged errors run after run."""
-    outs = [tmp_path / "a.json", tmp_path / "b.json"]
-    for out in outs:
-        p = run_script("fqe_offline.py", "--dataset", TINY, "--num-steps", 20, "--eval-every", 10, "--out-json", out)
-        assert p.returncode == 0, p.stderr
-    a, b = (json.loads(o.read_text()) for o in outs)
-    assert a["true_error"] == b["true_error"] and a["bellman_error"] == b["bellman_error"]
+@pytest.mark.parametrize(
+    "change, expected",
+    [({"lam": -0.1}, "--lam"), ({"target_every": 0}, "--target-every"), ({"target_every": -3}, "--target-every")],
+)
+def test_bad_flags_are_one_clear_line(change, expected, capsys):
+    args = fo.Args(**change)
+    with pytest.raises(SystemExit) as e:
+        fo.check_args(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("fqe_offline.py: error: ") and expected in err[0], err
