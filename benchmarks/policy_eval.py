@@ -97,8 +97,9 @@ def mean_ci(x):
 
 
 def raw_path(raw_dir, dataset, column, seed):
+    """Absolute: the runs execute in a temporary folder."""
     name = column.replace("(", "").replace(")", "")
-    return Path(raw_dir) / dataset / f"{name}__{seed}.json"
+    return Path(raw_dir).resolve() / dataset / f"{name}__{seed}.json"
 
 
 def run_one(job):
@@ -115,12 +116,15 @@ def run_one(job):
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with tempfile.TemporaryDirectory() as cwd:  # the TensorBoard events of benchmark runs are not kept
         p = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
-    if p.returncode != 0:
+    if p.returncode != 0 or not tmp.exists():
         print(f"FAILED {dataset} {column} seed {seed}: {p.stderr.strip()[-500:]}", flush=True)
         return None
     tmp.rename(out)
     j = json.loads(out.read_text())
-    print(f"{dataset:14s} {column:10s} seed {seed}: true_error {j['final_true_error']:.4g} ({j['wall_s']:.0f} s)")
+    print(
+        f"{dataset:14s} {column:10s} seed {seed}: true_error {j['final_true_error']:.4g} ({j['wall_s']:.0f} s)",
+        flush=True,
+    )
     return j
 
 
@@ -306,6 +310,8 @@ if __name__ == "__main__":
             futures = {pool.submit(run_one, j): j[1] for j in jobs}
             for fut in as_completed(futures):
                 dataset = futures[fut]
+                if fut.exception() is not None:  # a broken run must not pass unnoticed
+                    print(f"FAILED {dataset}: {fut.exception()!r}", flush=True)
                 left[dataset] -= 1
                 if left[dataset] == 0:  # a dataset is complete: rewrite the report now (commit as you go)
                     write_report(args, command, started)
