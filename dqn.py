@@ -10,6 +10,7 @@ written as features phi_theta(s) and a linear head (w, b), one output per action
 import logging
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -241,7 +242,8 @@ if __name__ == "__main__":
         optimizer.step()
         return info
 
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(f"runs/{run_name}", flush_secs=10)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))  # run the `finally` below on kill
     table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     print(f"run: runs/{run_name} (device {device}, {torch.get_num_threads()} threads)")

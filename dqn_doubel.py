@@ -10,6 +10,7 @@ The residual trains the features phi_theta through both Q(s,a) and max_a' Q(s',a
 import logging
 import os
 import random
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -254,7 +255,8 @@ if __name__ == "__main__":
         optimizer.step()
         return info
 
-    writer = SummaryWriter(f"runs/{run_name}")
+    writer = SummaryWriter(f"runs/{run_name}", flush_secs=10)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))  # run the `finally` below on kill
     table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     print(f"run: runs/{run_name} (device {device}, {torch.get_num_threads()} threads)")

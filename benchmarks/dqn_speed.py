@@ -5,7 +5,7 @@ so that a change in the machine's load hits both alike. The figure is the traini
 per second between two of the script's own charts/SPS log points after --learning-starts (one gradient step of
 batch 256 per environment step), read from the TensorBoard events' wall times. A second part times one gradient
 step in-process: dqn.py's loss, the same loss with the one-pass torch.cat forward of s and s' that dqn_doubel.py
-uses, and dqn_doubel.py's loss, each with fused and with for-each Adam.
+uses, and dqn_doubel.py's loss, each with fused and with for-each Adam, taking their steps in turn.
 
     python benchmarks/dqn_speed.py            # writes benchmarks/results/dqn_speed.md
 """
@@ -35,7 +35,7 @@ class Args:
     env_ids: tuple[str, ...] = ("MinAtar/Breakout-v1", "LunarLander-v3")
     """environments to time"""
     repeats: int = 2
-    """runs of each script per environment; the table gives the median"""
+    """runs of each script per environment; the table gives the median (0: skip that part)"""
     learning_starts: int = 1_000
     """environment steps before the first gradient step"""
     measure_steps: int = 2_000
@@ -65,12 +65,16 @@ def training_sps(script, env_id, args, cwd):
     return (total - warm) / (points[total] - points[warm])
 
 
-def update_ms(module, concat, fused, steps, env_id="MinAtar/Breakout-v1"):
-    """Milliseconds per gradient step (batch 256) of a module's loss on a filled buffer."""
+def update_ms(steps, env_id="MinAtar/Breakout-v1"):
+    """Milliseconds per gradient step (batch 256) of each loss variant with fused and for-each Adam.
+
+    The variants take their steps in turn, one each per round, so that the machine's changing load hits all alike.
+    Returns {(variant, fused): median ms}.
+    """
     torch.manual_seed(0)
-    env = module.check_args(module.Args(env_id=env_id))
+    env = dqn.check_args(dqn.Args(env_id=env_id))
     space = env.observation_space
-    rb = module.ReplayBuffer(10_000, space.shape, space.dtype, torch.device("cpu"))
+    rb = dqn.ReplayBuffer(10_000, space.shape, space.dtype, torch.device("cpu"))
     obs, _ = env.reset(seed=0)
     for _ in range(2_000):
         action = env.action_space.sample()
@@ -78,31 +82,38 @@ def update_ms(module, concat, fused, steps, env_id="MinAtar/Breakout-v1"):
         rb.add(obs, next_obs, action, reward, terminated)
         obs = env.reset()[0] if terminated or truncated else next_obs
     obs_dim, n_actions = rb.observations[0].numel(), int(env.action_space.n)
-    q_network, target_network = module.QNetwork(obs_dim, n_actions), module.QNetwork(obs_dim, n_actions)
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=3e-4, fused=fused)
 
-    def loss_fn(data):
-        if module is dqn_doubel:
-            return dqn_doubel.dqn_loss(q_network, target_network, data, 0.99, 0.2)[0]
-        if concat:  # dqn.py's loss, but with dqn_doubel.py's single forward pass over torch.cat([s, s'])
-            feat_sa, _ = q_network.features(torch.cat([data.observations, data.next_observations])).chunk(2)
-            with torch.no_grad():
-                target = data.rewards + 0.99 * (1 - data.dones) * target_network(data.next_observations).max(1).values
-            q_sa = q_network.head(feat_sa).gather(1, data.actions[:, None]).view(-1)
-            return torch.nn.functional.mse_loss(q_sa, target)
-        return dqn.dqn_loss(q_network, target_network, data, 0.99)[0]
+    def concat_loss(q_network, target_network, data):
+        """dqn.py's loss, but with dqn_doubel.py's single forward pass over torch.cat([s, s'])."""
+        feat_sa, _ = q_network.features(torch.cat([data.observations, data.next_observations])).chunk(2)
+        with torch.no_grad():
+            target = data.rewards + 0.99 * (1 - data.dones) * target_network(data.next_observations).max(1).values
+        q_sa = q_network.head(feat_sa).gather(1, data.actions[:, None]).view(-1)
+        return torch.nn.functional.mse_loss(q_sa, target)
 
-    times = []
+    losses = {VARIANTS[0]: lambda q, t, data: dqn.dqn_loss(q, t, data, 0.99)[0],
+              VARIANTS[1]: concat_loss,
+              VARIANTS[2]: lambda q, t, data: dqn_doubel.dqn_loss(q, t, data, 0.99, 0.2)[0]}
+    runs = {}
+    for variant in VARIANTS:
+        for fused in (True, False):
+            q_network, target_network = dqn.QNetwork(obs_dim, n_actions), dqn.QNetwork(obs_dim, n_actions)
+            optimizer = torch.optim.Adam(q_network.parameters(), lr=3e-4, fused=fused)
+            runs[variant, fused] = (q_network, target_network, optimizer, [])
     for i in range(steps + 20):
         data = rb.sample(256)
-        start = time.perf_counter()
-        loss = loss_fn(data)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        if i >= 20:
-            times.append(time.perf_counter() - start)
-    return 1000 * statistics.median(times)
+        for (variant, _), (q_network, target_network, optimizer, times) in runs.items():
+            start = time.perf_counter()
+            loss = losses[variant](q_network, target_network, data)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            if i >= 20:  # after a warm-up
+                times.append(time.perf_counter() - start)
+    return {key: 1000 * statistics.median(run[3]) for key, run in runs.items()}
+
+
+VARIANTS = ("dqn.py (phi(s) alone)", "dqn.py with the torch.cat([s, s']) pass", "dqn_doubel.py")
 
 
 def machine():
@@ -129,13 +140,13 @@ if __name__ == "__main__":
         f"{load_before[0]:.2f} (the machine is shared: figures move with its load)",
         "",
         "Training-phase steps per second (one gradient step of batch 256 per environment step, --threads 1, seed 1),",
-        f"median of {args.repeats} runs each, the scripts alternated:",
+        f"median of {args.repeats} runs each (each run in brackets), the scripts alternated:",
         "",
         "| environment | dqn.py | dqn_doubel.py | dqn_doubel / dqn |",
         "|---|---|---|---|",
     ]
     with tempfile.TemporaryDirectory() as tmp:
-        for env_id in args.env_ids:
+        for env_id in args.env_ids if args.repeats > 0 else ():
             sps = {"dqn.py": [], "dqn_doubel.py": []}
             for r in range(args.repeats):
                 for script in sps:
@@ -144,15 +155,15 @@ if __name__ == "__main__":
                     sps[script].append(training_sps(script, env_id, args, cwd))
                     print(f"{env_id} {script} run {r}: {sps[script][-1]:.1f} steps/s", flush=True)
             a, b = statistics.median(sps["dqn.py"]), statistics.median(sps["dqn_doubel.py"])
-            lines.append(f"| {env_id} | {a:.0f} | {b:.0f} | {b / a:.2f} |")
+            each = {script: ", ".join(f"{v:.0f}" for v in values) for script, values in sps.items()}
+            lines.append(f"| {env_id} | {a:.0f} ({each['dqn.py']}) | {b:.0f} ({each['dqn_doubel.py']}) | {b / a:.2f} |")
     if args.update_steps > 0:
         lines += ["", f"One gradient step in-process (MinAtar/Breakout-v1, batch 256, 1 thread), median of "
-                  f"{args.update_steps}, ms:", "", "| loss | fused Adam | for-each Adam |", "|---|---|---|"]
-        for name, module, concat in [("dqn.py (phi(s) alone)", dqn, False),
-                                     ("dqn.py with the torch.cat([s, s']) pass", dqn, True),
-                                     ("dqn_doubel.py", dqn_doubel, True)]:
-            fused, foreach = (update_ms(module, concat, f, args.update_steps) for f in (True, False))
-            lines.append(f"| {name} | {fused:.2f} | {foreach:.2f} |")
+                  f"{args.update_steps}, the six variants in turn, ms:", "",
+                  "| loss | fused Adam | for-each Adam |", "|---|---|---|"]
+        ms = update_ms(args.update_steps)
+        for variant in VARIANTS:
+            lines.append(f"| {variant} | {ms[variant, True]:.2f} | {ms[variant, False]:.2f} |")
             print(lines[-1], flush=True)
     lines += ["", f"Load average after: {os.getloadavg()[0]:.2f}"]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,10 @@
 """The DQN family: gradient masking, lam = 0 equivalence, determinism, episode boundaries, the environments,
 end-to-end runs, learning, bad input. The gradient tests import the scripts' own loss functions."""
 
+import os
 import runpy
+import signal
+import subprocess
 import sys
 
 import gymnasium as gym
@@ -307,3 +310,22 @@ def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, mes
     assert len(lines) == 1 and message in lines[0] and lines[0].startswith(f"{script}: error:"), result.stderr
     assert "Traceback" not in result.stderr
     assert not (tmp_path / "runs").exists()  # stopped before any work
+
+
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
+    """Ctrl-C or a kill in the middle of a long run: the events written so far are all on disk."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / "dqn_doubel.py"), "--env-id", "CartPole-v1", "--threads", "1",
+                             "--total-timesteps", "1000000", "--learning-starts", "100", "--batch-size", "32",
+                             "--log-every", "50", "--eval-every", "0", "--buffer-size", "10000"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+    for line in proc.stdout:  # the console prints every 5 * log_every steps
+        if line.startswith("step=500 "):
+            break
+    proc.send_signal(how)
+    proc.wait(timeout=60)
+    assert proc.returncode != 0
+    scalars = read_scalars(only_run_dir(tmp_path))
+    steps = [s for s, _ in scalars["losses/doubel_loss"]]
+    assert steps[:9] == list(range(100, 501, 50))
