@@ -318,14 +318,13 @@ if __name__ == "__main__":
                                                                     alpha, args.gamma, args.lam, g_next[:, 1])
         qf_loss = qf1_loss + qf2_loss
         doubel_loss = doubel1_loss + doubel2_loss
-        q_optimizer.zero_grad()
-        (qf_loss + doubel_loss).backward()
-        q_optimizer.step()
-
-        # g_beta regresses each critic's soft value of s' (Alg. 2, line 4); only g receives this gradient
+        # g_beta regresses each critic's soft value of s' (Alg. 2, line 4). The critics' losses read g detached and
+        # g's target is detached, so one backward gives each its own gradient: only g receives this one
         g_loss = F.mse_loss(g_next, torch.stack([v1_next, v2_next], 1))
+        q_optimizer.zero_grad()
         g_optimizer.zero_grad()
-        g_loss.backward()
+        (qf_loss + doubel_loss + g_loss).backward()
+        q_optimizer.step()
         g_optimizer.step()
 
         # actor: minimise alpha log pi(a|s) - min_j Q_j(s, a), a ~ pi(.|s), through the updated critics;
