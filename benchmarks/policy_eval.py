@@ -53,6 +53,10 @@ class Args:
     """the report"""
     report_only: bool = False
     """rewrite the report from the runs already in --raw-dir, run nothing"""
+    run_command: str = ""
+    """with --report-only: the command that made the runs (written in the report instead of this one)"""
+    note: str = ""
+    """a line added to the report's header (provenance of hand-placed runs, interruptions)"""
 
 
 # (column, algo, target_every, which lam)
@@ -208,12 +212,14 @@ def write_report(args, command, started):
         f"{args.num_steps} gradient steps), mean ± 95% Student-t CI over the seeds; the paper's Table 1 "
         "(20 runs, its own datasets) in the line under ours. Lower is better.",
         "",
-        f"- command: `{command}`",
+        f"- command: `{args.run_command or command}`"
+        + (f" (report rewritten by `{command}`)" if args.run_command else ""),
         f"- git commit: `{git_commit()}` (the benchmark's code; the report was written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})",  # noqa: E501
         f"- machine: {machine()}; {args.workers} runs at a time, one thread each, CPU, shared with other jobs",
         f"- seeds: 1..{args.seeds} per cell; lam = {args.doubel_lam} for DouBel, {args.bc_lam} for BC; "
         "batch 256, Adam lr 3e-4, 3x256 ReLU network, evaluation every "
         f"{args.eval_every} steps over the whole dataset",
+        *([f"- note: {args.note}"] if args.note else []),
         "",
     ]
     header = "| dataset | " + " | ".join(c for c, *_ in COLUMNS) + " |"
