@@ -213,7 +213,7 @@ def write_report(args, command, started):
         "(20 runs, its own datasets) in the line under ours. Lower is better.",
         "",
         f"- command: `{args.run_command or command}`"
-        + (f" (report rewritten by `{command}`)" if args.run_command else ""),
+        + (" (report rewritten with `--report-only`)" if args.report_only else ""),
         f"- git commit: `{git_commit()}` (the benchmark's code; the report was written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})",  # noqa: E501
         f"- machine: {machine()}; {args.workers} runs at a time, one thread each, CPU, shared with other jobs",
         f"- seeds: 1..{args.seeds} per cell; lam = {args.doubel_lam} for DouBel, {args.bc_lam} for BC; "
@@ -282,7 +282,7 @@ def write_report(args, command, started):
         lines += [
             "",
             f"Wall time per run: mean {np.mean(walls):.0f} s, min {np.min(walls):.0f} s, max {np.max(walls):.0f} s "
-            f"({len(walls)} runs; benchmark wall time so far {time.time() - started:.0f} s in this invocation).",
+            f"({len(walls)} runs, each on one thread beside other jobs on the shared machine).",
         ]
     lines += ["", "## Curves (Fig. 2 analogue)", ""]
     for dataset in done:
