@@ -214,7 +214,7 @@ def write_report(args, command, started):
         "",
         f"- command: `{args.run_command or command}`"
         + (" (report rewritten with `--report-only`)" if args.report_only else ""),
-        f"- git commit: `{git_commit()}` (the benchmark's code; the report was written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})",  # noqa: E501
+        f"- git commit: `{git_commit()}` (HEAD when the report was written; {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())})",  # noqa: E501
         f"- machine: {machine()}; {args.workers} runs at a time, one thread each, CPU, shared with other jobs",
         f"- seeds: 1..{args.seeds} per cell; lam = {args.doubel_lam} for DouBel, {args.bc_lam} for BC; "
         "batch 256, Adam lr 3e-4, 3x256 ReLU network, evaluation every "
