@@ -1,9 +1,15 @@
 #!/usr/bin/env bash
-# Makes the 12 datasets, one environment after another on one thread: bash datasets/collect_all.sh STEPS
+# Makes the datasets, one environment after another on one thread, each with its own PPO budget:
+#   bash datasets/collect_all.sh Hopper-v4=1000000 Walker2d-v4=600000 HalfCheetah-v4=700000 Ant-v4=500000
+# (with no argument: the paper's 1M steps for all four). Logs go to datasets/logs/<Env>.log.
 set -u
 cd "$(dirname "$0")/.."
-steps=${1:-1000000}
-for env in Hopper-v4 Walker2d-v4 HalfCheetah-v4 Ant-v4; do
+mkdir -p datasets/logs
+jobs=("$@")
+[ ${#jobs[@]} -eq 0 ] && jobs=(Hopper-v4=1000000 Walker2d-v4=1000000 HalfCheetah-v4=1000000 Ant-v4=1000000)
+for job in "${jobs[@]}"; do
+  env=${job%%=*}
+  steps=${job#*=}
   OMP_NUM_THREADS=1 python datasets/collect.py --env-id "$env" --total-timesteps "$steps" --seed 1 \
     > "datasets/logs/${env%-v4}.log" 2>&1
 done
