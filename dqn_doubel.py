@@ -176,8 +176,8 @@ def dqn_loss(q_network, target_network, data, gamma, lam):
     with torch.no_grad():
         # T = r + gamma (1-d) max_a' Qtarg(s', a')
         target = data.rewards + gamma * (1 - data.dones) * target_network(data.next_observations).max(1).values
-    # phi_theta(s) and phi_theta(s') in one forward pass
-    feat_sa, feat_next = q_network.features(torch.cat([data.observations, data.next_observations])).chunk(2)
+    feat_sa = q_network.features(data.observations)  # phi_theta(s)
+    feat_next = q_network.features(data.next_observations)  # phi_theta(s'), with a graph: R^2 differentiates it
     q_sa = q_network.head(feat_sa).gather(1, data.actions[:, None]).view(-1)  # phi_theta(s) . w_a + b_a
     qf_loss = F.mse_loss(q_sa, target)
     # DouBel (Alg. 2, line 2): R = r + gamma (1-d) max_a' Qm(s',a') - Qm(s,a), where Qm reads the features with the

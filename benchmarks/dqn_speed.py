@@ -4,8 +4,8 @@ Each script runs as a user would run it (a subprocess, --threads 1, OMP_NUM_THRE
 so that a change in the machine's load hits both alike. The figure is the training-phase rate: environment steps
 per second between two of the script's own charts/SPS log points after --learning-starts (one gradient step of
 batch 256 per environment step), read from the TensorBoard events' wall times. A second part times one gradient
-step in-process: dqn.py's loss, the same loss with the one-pass torch.cat forward of s and s' that dqn_doubel.py
-uses, and dqn_doubel.py's loss, each with fused and with for-each Adam, taking their steps in turn.
+step in-process: dqn.py's loss and dqn_doubel.py's loss, each with fused and with for-each Adam, taking their
+steps in turn.
 
     python benchmarks/dqn_speed.py            # writes benchmarks/results/dqn_speed.md
 """
@@ -83,17 +83,8 @@ def update_ms(steps, env_id="MinAtar/Breakout-v1"):
         obs = env.reset()[0] if terminated or truncated else next_obs
     obs_dim, n_actions = rb.observations[0].numel(), int(env.action_space.n)
 
-    def concat_loss(q_network, target_network, data):
-        """dqn.py's loss, but with dqn_doubel.py's single forward pass over torch.cat([s, s'])."""
-        feat_sa, _ = q_network.features(torch.cat([data.observations, data.next_observations])).chunk(2)
-        with torch.no_grad():
-            target = data.rewards + 0.99 * (1 - data.dones) * target_network(data.next_observations).max(1).values
-        q_sa = q_network.head(feat_sa).gather(1, data.actions[:, None]).view(-1)
-        return torch.nn.functional.mse_loss(q_sa, target)
-
     losses = {VARIANTS[0]: lambda q, t, data: dqn.dqn_loss(q, t, data, 0.99)[0],
-              VARIANTS[1]: concat_loss,
-              VARIANTS[2]: lambda q, t, data: dqn_doubel.dqn_loss(q, t, data, 0.99, 0.2)[0]}
+              VARIANTS[1]: lambda q, t, data: dqn_doubel.dqn_loss(q, t, data, 0.99, 0.2)[0]}
     runs = {}
     for variant in VARIANTS:
         for fused in (True, False):
@@ -113,7 +104,7 @@ def update_ms(steps, env_id="MinAtar/Breakout-v1"):
     return {key: 1000 * statistics.median(run[3]) for key, run in runs.items()}
 
 
-VARIANTS = ("dqn.py (phi(s) alone)", "dqn.py with the torch.cat([s, s']) pass", "dqn_doubel.py")
+VARIANTS = ("dqn.py", "dqn_doubel.py")
 
 
 def machine():
@@ -159,7 +150,7 @@ if __name__ == "__main__":
             lines.append(f"| {env_id} | {a:.0f} ({each['dqn.py']}) | {b:.0f} ({each['dqn_doubel.py']}) | {b / a:.2f} |")
     if args.update_steps > 0:
         lines += ["", f"One gradient step in-process (MinAtar/Breakout-v1, batch 256, 1 thread), median of "
-                  f"{args.update_steps}, the six variants in turn, ms:", "",
+                  f"{args.update_steps}, the four variants in turn, ms:", "",
                   "| loss | fused Adam | for-each Adam |", "|---|---|---|"]
         ms = update_ms(args.update_steps)
         for variant in VARIANTS:

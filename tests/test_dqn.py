@@ -45,8 +45,8 @@ def grads(loss, params):
 
 
 def unmasked_residual(q_network, batch, detach_next=False):
-    """R = r + gamma (1-d) max_a' Q(s',a') - Q(s,a) with the head NOT detached, in the same single forward pass."""
-    q, q_next = q_network(torch.cat([batch.observations, batch.next_observations])).chunk(2)
+    """R = r + gamma (1-d) max_a' Q(s',a') - Q(s,a) with the head NOT detached, the same two forward passes."""
+    q, q_next = q_network(batch.observations), q_network(batch.next_observations)
     v_next = q_next.max(1).values
     v_next = v_next.detach() if detach_next else v_next
     return batch.rewards + GAMMA * (1 - batch.dones) * v_next - q.gather(1, batch.actions[:, None]).view(-1)
