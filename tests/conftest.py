@@ -1,6 +1,7 @@
 """Shared test helpers: run a script as a user would, and read back what it logged."""
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # One thread per test process: the suite must not fight itself on a 2-core machine.
 torch.set_num_threads(1)
+
+
+def default_signals():
+    """Popen's preexec_fn: undo an inherited SIG_IGN for SIGINT (a shell's background jobs ignore it), so that a
+    test's Ctrl-C reaches the script as it would from a terminal."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _run(script, *args, cwd, timeout=600):

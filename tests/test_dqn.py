@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, only_run_dir, read_scalars
+from conftest import ROOT, default_signals, only_run_dir, read_scalars
 
 import dqn
 import dqn_doubel
@@ -317,7 +317,7 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
                              "--total-timesteps", "1000000", "--learning-starts", "100", "--batch-size", "32",
                              "--log-every", "50", "--eval-every", "0", "--buffer-size", "10000"], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS="1"))
+                            env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=default_signals)
     for line in proc.stdout:  # the console prints every 5 * log_every steps
         if line.startswith("step=500 "):
             break

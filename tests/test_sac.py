@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, only_run_dir, read_scalars
+from conftest import ROOT, default_signals, only_run_dir, read_scalars
 
 import sac
 import sac_doubel
@@ -285,7 +285,7 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
     proc = subprocess.Popen([sys.executable, str(ROOT / "sac.py"), "--env-id", "Pendulum-v1", "--threads", "1",
                              "--total-timesteps", "1000000", "--learning-starts", "100", "--log-every", "50",
                              "--eval-every", "0"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+                            text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=default_signals)
     for line in proc.stdout:  # the console prints every 5 * log_every steps
         if line.startswith("step=500 "):
             break
