@@ -8,6 +8,7 @@ squared distance to q_true, the paper's numbers beside ours) and one PNG of curv
 Usage: python benchmarks/policy_eval.py --seeds 5 --workers 2
 """
 
+import hashlib
 import json
 import os
 import platform
@@ -104,6 +105,24 @@ def raw_path(raw_dir, dataset, column, seed):
     """Absolute: the runs execute in a temporary folder."""
     name = column.replace("(", "").replace(")", "")
     return Path(raw_dir).resolve() / dataset / f"{name}__{seed}.json"
+
+
+def check_stamp(raw_dir, dataset):
+    """The runs kept for a dataset were made on this very file: a re-collected dataset must not reuse old runs.
+
+    `<raw_dir>/<dataset>/dataset.sha256` holds the sha256 of `datasets/<dataset>.npz`; it is written the first time.
+    """
+    sha = hashlib.sha256((ROOT / "datasets" / f"{dataset}.npz").read_bytes()).hexdigest()
+    stamp = Path(raw_dir) / dataset / "dataset.sha256"
+    if stamp.exists() and stamp.read_text().strip() != sha:
+        print(
+            f"policy_eval.py: error: the runs in {stamp.parent} were made on another datasets/{dataset}.npz "
+            f"(sha256 differs); delete that folder to rerun them",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
+    stamp.parent.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(sha + "\n")
 
 
 def run_one(job):
@@ -299,12 +318,13 @@ if __name__ == "__main__":
         if not (ROOT / "datasets" / f"{d}.npz").exists():
             print(f"policy_eval.py: error: dataset datasets/{d}.npz not found", file=sys.stderr)
             raise SystemExit(2)
+    for d in args.datasets:
+        check_stamp(args.raw_dir, d)
     started = time.time()
     os.makedirs(Path(args.out_md).parent, exist_ok=True)
     if not args.report_only:
         jobs = []
         for dataset in args.datasets:
-            (Path(args.raw_dir) / dataset).mkdir(parents=True, exist_ok=True)
             # seed-major inside a dataset: if the time runs out, every column has its first seeds
             for seed in range(1, args.seeds + 1):
                 for col in COLUMNS:

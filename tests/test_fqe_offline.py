@@ -282,3 +282,16 @@ def test_bad_flags_are_one_clear_line(change, expected, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("fqe_offline.py: error: ") and expected in err[0], err
+
+
+def test_policy_eval_refuses_runs_made_on_another_dataset(run_script, tmp_path):
+    """A re-collected dataset must not silently reuse the benchmark runs kept for the old file."""
+    raw = tmp_path / "raw"
+    (raw / "tiny_chain").mkdir(parents=True)
+    (raw / "tiny_chain" / "dataset.sha256").write_text("0" * 64 + "\n")
+    args = ["--datasets", "tiny_chain", "--raw-dir", raw, "--out-md", tmp_path / "pe.md", "--report-only"]
+    p = run_script("benchmarks/policy_eval.py", *args)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("policy_eval.py: error:") and "sha256" in lines[0], p.stderr
+    assert not (tmp_path / "pe.md").exists()  # stopped before any work
