@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Makes the datasets, one environment after another on one thread, each with its own PPO budget:
-#   bash datasets/collect_all.sh Hopper-v4=1000000 Walker2d-v4=600000 HalfCheetah-v4=700000 Ant-v4=500000
+#   bash datasets/collect_all.sh Hopper-v4=1000000 Walker2d-v4=600000 HalfCheetah-v4=500000 Ant-v4=1000000
 # (with no argument: the paper's 1M steps for all four). Logs go to datasets/logs/<Env>.log.
 set -u
 cd "$(dirname "$0")/.."
