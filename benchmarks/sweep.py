@@ -381,8 +381,10 @@ def run_wall_s(attempts):
 
 def die_with_parent():
     """Popen's preexec_fn: the script gets SIGTERM if the runner dies (even by SIGKILL), so no orphan keeps running
-    in a job folder that a restarted runner cleans up; and SIGINT's default is restored (shells' background jobs
-    ignore it)."""
+    in a job folder that a restarted runner cleans up; SIGINT's default is restored (shells' background jobs
+    ignore it); and the stop signals, which the runner blocks while it starts a script, are unblocked: a child
+    inherits the signal mask, and a script that cannot see SIGTERM cannot write its checkpoint when stopped."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     try:
         import ctypes

@@ -112,10 +112,15 @@ def test_killed_mid_grid_resumes_without_redoing_a_finished_run(tmp_path):
     while not results(tmp_path) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     second = tmp_path / "raw" / "tiny" / "DQN_plus_DouBel" / "CartPole-v1" / "seed1"
-    while not (second / "runs").exists() and time.time() < deadline and proc.poll() is None:  # it has started
+    log = second / "stdout.log"  # "run: ..." is printed once the script's SIGTERM handler is in place
+    while not (log.exists() and "run: " in log.read_text()) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)  # kill the runner while the second run is going
+    stopped_at = time.time()
     out, err = proc.communicate(timeout=120)
+    # the script saw the SIGTERM (it is not blocked in the child) and stopped at once, not SIGKILLed after the grace
+    assert time.time() - stopped_at < 60, (out, err)
+    assert json.loads((second / "attempts.json").read_text())[0]["rc"] == 128 + signal.SIGTERM, (out, err)
     assert proc.returncode == 128 + signal.SIGTERM, (out, err)
     first = results(tmp_path)
     assert len(first) == 1 and "stopped DQN + DouBel CartPole-v1 seed 1" in out, (out, err)
