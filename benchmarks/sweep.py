@@ -22,10 +22,20 @@ benchmarks/results/sample_efficiency.md and its PNGs (final deterministic evalua
 95% t CI, IQM with rliable's bootstrap CI, the paper's Table 2 beside it, learning curves, squared Bellman error,
 the paper's orderings marked holds / does not hold / undecided).
 
-    python benchmarks/sweep.py --grid walker-must --workers 1        # the study on this machine, resumable
-    python benchmarks/sweep.py --grid paper --dry-run                # the full Table 2 grid: 700 jobs
+The defaults write under runs_benchmark/ (git-ignored). The committed study lives in benchmarks/results/ and is
+extended with STUDY_FLAGS (`--raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/sample_efficiency.md`):
+
+    python benchmarks/sweep.py --grid walker-must --workers 2 --raw-dir benchmarks/results/sweep_raw \
+        --out-md benchmarks/results/sample_efficiency.md --commit          # the study on this machine, resumable
+    python benchmarks/sweep.py --grid paper --dry-run                        # the full Table 2 grid: 700 jobs
     python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition cpu --timeout-min 1440
-    python benchmarks/sweep.py --grid walker-must --only-report      # rewrite the report from disk
+    python benchmarks/sweep.py --variants SAC DouBel --envs Hopper-v4 --seeds 1 2 3 --total-timesteps 50000 \
+        --workers 2                                                          # your own grid, in runs_benchmark/
+    python benchmarks/sweep.py --grid walker-must --only-report --raw-dir benchmarks/results/sweep_raw \
+        --out-md benchmarks/results/sample_efficiency.md                    # rewrite the report from disk
+
+A job folder that holds a run of another command (the grid changed, or two studies share --raw-dir) stops the
+runner before it starts anything.
 """
 
 import calendar
@@ -39,7 +49,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +113,9 @@ GRIDS = {
                                "--buffer-size", "1000", "--batch-size", "32", "--log-every", "50")),
 }
 STUDY_GRIDS = ("walker-must", "hopper-should", "lam-sweep")  # the report covers whichever of these are on disk
+# The committed study's folders. The defaults write under runs_benchmark/ (git-ignored), so that no command without
+# these flags adds runs to, or rewrites, a committed file.
+STUDY_FLAGS = "--raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/sample_efficiency.md"
 
 # The paper's Table 2: undiscounted return after 500K training steps, mean ± 95% CI over 20 runs (copied verbatim).
 PAPER_TABLE2 = {
@@ -118,15 +131,21 @@ PAPER_TABLE2 = {
 class Args:
     grid: str = "walker-must"
     """named grid: walker-must, hopper-should, lam-sweep, paper, tiny"""
+    variants: tuple[str, ...] = ()
+    """run these variants (labels of the table at the top of this file) instead of the grid's"""
+    envs: tuple[str, ...] = ()
+    """run on these environment ids instead of the grid's"""
+    total_timesteps: int = 0
+    """environment steps per run instead of the grid's (0: the grid's); folders <grid>-<N>steps, custom-<N>steps"""
     workers: int = 1
     """runs at a time (local and submitit-local launchers), one thread each"""
     seeds: tuple[int, ...] = ()
     """run only these seeds of the grid (default: all of them)"""
     launcher: str = "local"
     """local (a subprocess pool here), submitit-local (submitit's LocalExecutor here) or slurm (submitit)"""
-    raw_dir: str = "benchmarks/results/sweep_raw"
-    """where the job folders go: <raw-dir>/<grid>/<variant>/<env>/seed<K>/"""
-    out_md: str = "benchmarks/results/sample_efficiency.md"
+    raw_dir: str = "runs_benchmark/sweep_raw"
+    """where the job folders go: <raw-dir>/<grid>/<variant>/<env>/seed<K>/ (the committed study: STUDY_FLAGS)"""
+    out_md: str = "runs_benchmark/sample_efficiency.md"
     """the report (its PNGs go beside it, named after it)"""
     dry_run: bool = False
     """list the jobs (one command each, and whether each is done) and run nothing"""
@@ -164,6 +183,28 @@ class Args:
 def slug(text):
     """'DouBel (NB, H3)' -> 'DouBel_NB_H3'; '--lam 0.01' -> 'lam0.01'."""
     return re.sub(r"[^A-Za-z0-9.-]+", "_", text.replace("--", "").replace("+", "plus")).strip("_")
+
+
+def selected_grid(args):
+    """The named grid, with --variants, --envs, --seeds and --total-timesteps applied: (folder name, Grid)."""
+    grid = GRIDS[args.grid]
+    if not (args.variants or args.envs or args.total_timesteps):
+        return args.grid, grid
+    grid = replace(grid, variants=args.variants or grid.variants, envs=args.envs or grid.envs,
+                   seeds=args.seeds or grid.seeds, total_timesteps=args.total_timesteps or grid.total_timesteps)
+    if args.variants or args.envs:  # not the named grid any more: folders of its own, named by the budget
+        return f"custom-{grid.total_timesteps}steps", grid
+    changed = grid.total_timesteps != GRIDS[args.grid].total_timesteps
+    return (f"{args.grid}-{grid.total_timesteps}steps" if changed else args.grid), grid
+
+
+def stale_job(job):
+    """A job folder that holds a run of another command (the grid changed, or --raw-dir mixes two studies)."""
+    p = Path(job["folder"]) / "attempts.json"
+    if not p.exists():
+        return None
+    first = (json.loads(p.read_text()) or [{}])[0].get("cmd", [])
+    return None if first[2:] == job["argv"] else " ".join(first[1:])
 
 
 def list_jobs(grid_name, grid, raw_dir, seeds=()):
@@ -770,6 +811,16 @@ def progress_lines(grid, todo):
     return out
 
 
+def dir_flags(args):
+    """The --raw-dir / --out-md flags that reproduce this report's folders (none for the defaults)."""
+    flags = []
+    for flag, value, default in (("--raw-dir", args.raw_dir, Args.raw_dir), ("--out-md", args.out_md, Args.out_md)):
+        if Path(value).resolve() != (ROOT / default).resolve():
+            rel = Path(value).resolve()
+            flags.append(f"{flag} {rel.relative_to(ROOT) if rel.is_relative_to(ROOT) else rel}")
+    return (" " + " ".join(flags)) if flags else ""
+
+
 def write_report(args, command):
     import matplotlib
 
@@ -780,6 +831,7 @@ def write_report(args, command):
     out.parent.mkdir(parents=True, exist_ok=True)
     grids = [g for g in STUDY_GRIDS if (Path(args.raw_dir) / g).exists()] if args.grid in STUDY_GRIDS else [args.grid]
     stem = out.stem
+    dirs = dir_flags(args)
     lines = [
         "# Sample efficiency of SAC with a fast target, with and without DouBel (Table 2, Fig. 4, Fig. 6, App. A)",
         "",
@@ -790,8 +842,9 @@ def write_report(args, command):
         "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
         "so they are not expected to match; the orderings are what is compared.**",
         "",
-        (f"- runs made by `python benchmarks/sweep.py --grid <grid>` (resumable; each run's exact command is in its "
-         f"`result.json`); this page rewritten by `{command}`" if args.only_report else f"- command: `{command}`"),
+        (f"- runs made by `python benchmarks/sweep.py --grid <grid>{dirs}` (resumable; each run's exact command is "
+         f"in its `result.json`); this page rewritten by `{command}`" if args.only_report
+         else f"- command: `{command}`"),
         f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, HEAD `{provenance()['commit']}`",
         "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
         "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
@@ -817,7 +870,7 @@ def write_report(args, command):
                    "remaining runs land; with fewer than 2 runs a variant has no CI."
                    if partial else f"All {total} runs finished."), ""]
         if not done:
-            lines += [f"Nothing finished yet. Run: `python benchmarks/sweep.py --grid {g} --workers 2`", ""]
+            lines += [f"Nothing finished yet. Run: `python benchmarks/sweep.py --grid {g} --workers 2{dirs}`", ""]
             lines += progress_lines(grid, jobs)
             continue
         commits = sorted({r[1]["commit"] for rs in runs.values() for r in rs})
@@ -935,14 +988,16 @@ def write_report(args, command):
         todo = [j for j in jobs if not job_done(j)]
         lines += progress_lines(grid, todo)
         if todo:
-            lines += [f"Still to run ({len(todo)}): `python benchmarks/sweep.py --grid {g} --workers 2` (resumes; "
-                      f"`--dry-run` lists them).", ""]
+            lines += [f"Still to run ({len(todo)}): `python benchmarks/sweep.py --grid {g} --workers 2{dirs}` "
+                      "(resumes; `--dry-run` lists them).", ""]
     lines += ["## The other grids", "",
-              "- `python benchmarks/sweep.py --grid walker-must --workers 2`: the must grid (25 runs), resumes.",
-              "- `python benchmarks/sweep.py --grid hopper-should --workers 2`: Hopper-v4, SAC, SAC (T10), DouBel, "
-              "5 seeds, 100K steps (15 runs).",
-              "- `python benchmarks/sweep.py --grid lam-sweep --workers 2`: App. A.3's lam in {0.01, 0.05, 0.1, 0.2, "
-              "0.5}, DouBel with a 3-layer critic (as A.3 says), Walker2d-v4, 3 seeds, 100K steps (15 runs).",
+              f"- `python benchmarks/sweep.py --grid walker-must --workers 2{dirs}`: the must grid (25 runs), "
+              "resumes.",
+              f"- `python benchmarks/sweep.py --grid hopper-should --workers 2{dirs}`: Hopper-v4, SAC, SAC (T10), "
+              "DouBel, 5 seeds, 100K steps (15 runs).",
+              f"- `python benchmarks/sweep.py --grid lam-sweep --workers 2{dirs}`: App. A.3's lam in "
+              "{0.01, 0.05, 0.1, 0.2, 0.5}, DouBel with a 3-layer critic (as A.3 says), Walker2d-v4, 3 seeds, "
+              "100K steps (15 runs).",
               "- `python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition <partition> "
               "--timeout-min 1440 --array-parallelism 256`: Table 2 in full (5 environments x 7 columns x 20 seeds, "
               "500K steps: 700 jobs) as one SLURM array through submitit; a job that is preempted or reaches its "
@@ -1003,9 +1058,20 @@ def check_args(args):
         v = getattr(args, name)
         if not math.isfinite(v) or v < 0 or (name == "mem_gb" and v == 0):
             fail(f"--{name.replace('_', '-')} must be a finite number > 0, got {v}")
+    unknown = [v for v in args.variants if v not in VARIANTS]
+    if unknown:
+        fail(f"unknown variant(s) {unknown} (known: {', '.join(VARIANTS)})")
+    bad_env = [e for e in args.envs if e not in gym_registry()]
+    if bad_env:
+        fail(f"unknown environment(s) {bad_env} (not in Gymnasium's registry)")
+    if args.total_timesteps < 0 or any(s < 0 for s in args.seeds):
+        fail(f"--total-timesteps and --seeds must be >= 0, got {args.total_timesteps} and {list(args.seeds)}")
+    custom = args.variants or args.envs or args.total_timesteps
     bad = [s for s in args.seeds if s not in GRIDS[args.grid].seeds]
-    if bad:
-        fail(f"--seeds {bad} not in grid {args.grid} (seeds {GRIDS[args.grid].seeds[0]}-{GRIDS[args.grid].seeds[-1]})")
+    if bad and not custom:
+        seeds = GRIDS[args.grid].seeds
+        fail(f"--seeds {bad} not in grid {args.grid} (seeds {seeds[0]}-{seeds[-1]}; any seeds with --variants, "
+             "--envs or --total-timesteps)")
     if args.dry_run and args.only_report:
         fail("--dry-run and --only-report exclude each other")
     if args.launcher == "slurm" and not args.dry_run and not args.only_report and shutil.which("srun") is None:
@@ -1018,11 +1084,29 @@ def check_args(args):
             fail(f"cannot write under {d} ({p} is {'not a folder' if not p.is_dir() else 'not writable'})")
 
 
+def gym_registry():
+    import gymnasium as gym
+
+    try:  # MinAtar's games are registered by their own package
+        import minatar.gym
+
+        minatar.gym.register_envs()
+    except ImportError:
+        pass
+    return gym.registry
+
+
 def main():
     args = tyro.cli(Args)
     check_args(args)
-    grid = GRIDS[args.grid]
+    name, grid = selected_grid(args)
+    GRIDS[name] = grid
+    args.grid = name  # a grid with another budget has its own folders, and the report covers it alone
     jobs = list_jobs(args.grid, grid, args.raw_dir, args.seeds)
+    for j in jobs:
+        other = stale_job(j)
+        if other:
+            fail(f"{j['folder']} holds a run of another command ({other}); pass another --raw-dir")
     command = "python benchmarks/sweep.py " + " ".join(sys.argv[1:])
     if args.dry_run:
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `--dry-run | head` ends quietly

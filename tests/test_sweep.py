@@ -49,6 +49,9 @@ def results(tmp_path):
     (["--mem-gb", "nan"], "--mem-gb must be a finite number"),
     (["--launcher", "pbs"], "unknown launcher 'pbs'"),
     (["--raw-dir", "{file}/raw", "--dry-run"], "cannot write under {file}/raw"),
+    (["--variants", "SAC", "PPO", "--dry-run"], "unknown variant(s) ['PPO']"),
+    (["--envs", "Hopper-v99", "--dry-run"], "unknown environment(s) ['Hopper-v99']"),
+    (["--total-timesteps", "-5", "--dry-run"], "--total-timesteps and --seeds must be >= 0"),
 ])  # fmt: skip
 def test_bad_flags_one_line_exit_2(flags, message, tmp_path):
     (tmp_path / "file").write_text("a file, not a folder")
@@ -77,6 +80,33 @@ def test_dry_run_lists_every_job_seed_major(tmp_path):
     scripts = [re.search(r"/(\w+\.py) --env-id", j).group(1) for j in jobs[:5]]
     assert scripts == ["sac.py", "sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py"] and len(jobs) == 25
     assert "--target-every 10" in jobs[1] and "--target-every" not in jobs[0]
+
+
+def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_study_alone(tmp_path):
+    p = run_sweep("--variants", "SAC", "DouBel", "--envs", "Hopper-v4", "--seeds", "7", "8", "--total-timesteps",
+                  "20000", "--dry-run", "--raw-dir", tmp_path / "raw")
+    assert p.returncode == 0 and p.stdout.startswith("# grid custom-20000steps: 4 jobs (0 done)"), p.stderr
+    jobs = [line for line in p.stdout.splitlines() if line.startswith("todo")]
+    assert [re.search(r"/(\w+\.py) --env-id Hopper-v4 --seed (\d) --total-timesteps 20000 ", j).groups()
+            for j in jobs] == [("sac.py", "7"), ("sac_doubel.py", "7"), ("sac.py", "8"), ("sac_doubel.py", "8")]
+    assert all(f"{tmp_path}/raw/custom-20000steps/" in j for j in jobs)
+    p = run_sweep("--grid", "walker-must", "--total-timesteps", "3000", "--dry-run", "--raw-dir", tmp_path / "raw")
+    assert p.stdout.startswith("# grid walker-must-3000steps: 25 jobs"), p.stdout  # never the 100K runs' folders
+    # no flags: runs_benchmark/ (git-ignored), not the committed benchmarks/results/
+    p = run_sweep("--grid", "walker-must", "--dry-run")
+    assert p.returncode == 0 and f"{ROOT}/runs_benchmark/sweep_raw/walker-must/SAC/" in p.stdout, p.stdout
+    assert "benchmarks/results" not in p.stdout
+
+
+def test_a_folder_holding_another_command_stops_the_runner(tmp_path):
+    p = run_sweep(*tiny_args(tmp_path, "--dry-run"))
+    first = next(line for line in p.stdout.splitlines() if line.startswith("todo")).split(" && ")[0][len("todo  cd "):]
+    Path(first).mkdir(parents=True)  # a run of another budget left in the folder the tiny grid's first job uses
+    (Path(first) / "attempts.json").write_text(json.dumps([{"cmd": ["python", "dqn.py", "--env-id", "CartPole-v1",
+                                                                    "--total-timesteps", "999"]}]))
+    p = run_sweep(*tiny_args(tmp_path))
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "holds a run of another command" in p.stderr, p.stderr
+    assert "--total-timesteps 999" in p.stderr and not (tmp_path / "report.md").exists()
 
 
 def test_prepare_resumes_from_checkpoint_only_when_the_script_can(tmp_path):
