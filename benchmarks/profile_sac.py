@@ -9,6 +9,9 @@ logging, and the rest of the loop. The first --skip learning steps are not charg
 microseconds per line and per Python call; the table gives the untraced CPU time per step of the same command
 beside it, so that cost is visible.
 
+By operator: the same command under torch.profiler, the self CPU time of each op summed by group (matmuls,
+ReLU forward and backward, copies, Adam), which tells how far the matmuls are from their isolated rate.
+
 The limit: the matmul FLOPs of one step (torch.utils.flop_counter on the script's own steps, forward and
 backward, the log steps' extras excluded) over the rate of one core's GEMM at the shapes that dominate
 (256 x 256 x 256, fp32 and bf16), measured here.
@@ -208,6 +211,45 @@ def matmul_flops(script, args):
     return float(next(line.split()[1] for line in proc.stdout.splitlines() if line.startswith("FLOPS")))
 
 
+# Operator groups of the torch.profiler table: self CPU time of each aten op / optimizer call, summed by group.
+OP_GROUPS = (
+    ("matmul (mm, addmm, bmm)", ("aten::mm", "aten::addmm", "aten::bmm")),
+    ("ReLU and its backward", ("aten::clamp_min", "aten::relu", "aten::threshold_backward")),
+    ("copies and casts (incl. addmm's bias broadcast)", ("aten::copy_", "aten::_to_copy", "aten::cat")),
+    ("Adam and zero_grad", ("Optimizer.", "aten::_fused_adam_", "aten::_foreach_")),
+)
+
+
+def op_breakdown(script, args):
+    """CPU ms per learning step by operator group: the script's run under torch.profiler (CPU activities)."""
+    code = (
+        "import runpy, sys, torch\n"
+        "from torch.profiler import profile, ProfilerActivity\n"
+        "torch.set_num_threads(1)\n"
+        f"path = {str(Path(args.script_dir) / script)!r}\n"
+        f"sys.argv = [path, '--env-id', {args.env_id!r}, '--threads', '1', '--total-timesteps',\n"
+        f"            '{args.learning_starts + args.steps}', '--learning-starts', '{args.learning_starts}',\n"
+        f"            '--eval-every', '0', '--log-every', '{args.log_every}',\n"
+        f"            '--target-every', '{args.target_every}',\n"
+        f"            *{args.extra.split()!r}]\n"
+        "with profile(activities=[ProfilerActivity.CPU]) as prof:\n"
+        "    runpy.run_path(path, run_name='__main__')\n"
+        "for e in prof.key_averages():\n"
+        "    print('OP', e.key.replace(' ', '_'), e.self_cpu_time_total)\n"
+    )
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cwd:
+        proc = run_checked([sys.executable, "-c", code], cwd)
+    ops = {w[1]: float(w[2]) for w in map(str.split, proc.stdout.splitlines()) if w[:1] == ["OP"]}
+    groups = {}
+    for name, prefixes in OP_GROUPS:
+        groups[name] = sum(v for k, v in ops.items() if any(k == p or (p.endswith(("_", ".")) and k.startswith(p))
+                                                              for p in prefixes))
+    groups["everything else"] = sum(ops.values()) - sum(groups.values())
+    return {k: v / 1000 / args.steps for k, v in groups.items()}  # microseconds in all -> ms per learning step
+
+
 def gemm_rate(dtype_name, n=256, reps=2000):
     """GFLOP/s (per CPU-second) of one core for an n x n x n matmul of the given dtype (median of 5 blocks)."""
     import torch
@@ -267,7 +309,7 @@ def main(args):
         with tempfile.TemporaryDirectory() as cwd:
             sps = untraced_sps(script, args, cwd)
         flops = matmul_flops(script, args)
-        rows[script] = ({k: 1000 * v / steps for k, v in times.items()}, sps, flops)
+        rows[script] = ({k: 1000 * v / steps for k, v in times.items()}, sps, flops, op_breakdown(script, args))
         ms = rows[script][0]
         print(f"{script}: " + ", ".join(f"{k} {v:.2f} ms" for k, v in ms.items())
               + f"; traced {sum(ms.values()):.2f} ms/step, untraced {1000 / sps:.2f} ms/step; "
@@ -301,6 +343,14 @@ def main(args):
             + " | ".join(f"{rows[s][2] / bf16 / 1e6:.2f}" for s in args.scripts) + " |",
             "| critic + actor step measured, ms | "
             + " | ".join(f"{rows[s][0]['critic step'] + rows[s][0]['actor step']:.2f}" for s in args.scripts) + " |"]
+    out += ["", "CPU milliseconds per learning step by operator (self time of each op in torch.profiler over the "
+            "whole run, random steps included, divided by the learning steps; the profiler adds about a "
+            "microsecond per op):", "",
+            "| operators | " + " | ".join(f"`{s}`" for s in args.scripts) + " |", "|---|" + "---|" * len(args.scripts)]
+    for group in rows[args.scripts[0]][3]:
+        out.append(f"| {group} | " + " | ".join(f"{rows[s][3][group]:.2f}" for s in args.scripts) + " |")
+    out.append("| **all torch ops** | " + " | ".join(f"**{sum(rows[s][3].values()):.2f}**" for s in args.scripts)
+               + " |")
     text = "\n".join(out) + "\n"
     print(text)
     if args.out:
