@@ -229,3 +229,38 @@ def test_help_names_the_docs_page(script):
     assert result.returncode == 0, result.stderr
     pages = re.findall(r"docs/[a-z_-]+\.md", result.stdout)
     assert pages and all((ROOT / page).is_file() for page in pages), result.stdout[:400]
+
+
+# The lines of sac.py that sac_bc.py changes: its docstring, its defaults (Walker2d-v4, T10), the loss with the
+# model terms, the update's call and backward, and the checkpoint's extra networks. sac_bc.py is kept in step with
+# sac.py by hand; a shared line changed in one file and not in the other shows up here as a new `-` line.
+SAC_BC_CHANGES = [
+    '"""Soft Actor-Critic with the stable-baselines3 MuJoCo settings (Table 3 of the paper).',
+    'The baseline of "Why not both? Combining Bellman losses in deep reinforcement learning"',
+    "(Sec. 6.2). Each critic is written as features phi_theta(s, a) and a linear head (w, b), so that",
+    "`diff -u sac.py sac_doubel.py` shows what DouBel adds and nothing else.",
+    "",
+    "    python sac.py --env-id Hopper-v4                     # SAC",
+    "    python sac.py --env-id Hopper-v4 --target-every 10   # SAC (T10): hard target copy every 10 steps",
+    "    python sac.py --env-id Hopper-v4 --critic-layers 3   # SAC (H3)",
+    "    python sac.py --resume runs/<run>                    # continue a stopped run exactly, from its checkpoint",
+    '    env_id: str = "Hopper-v4"',
+    "    target_every: int = 0",
+    "def critic_loss(qf, data, next_actions, next_log_pi, target, alpha, gamma):",
+    '    """The FQE loss of one critic, (Q(s,a) - T)^2 (Alg. 2, line 3). Returns (qf_loss, Q(s,a))."""',
+    "    return qf_loss, q",
+    "        qf1_loss, qf1_a_values = critic_loss(qf1, data, next_actions, next_log_pi, target, alpha, args.gamma)",
+    "        qf2_loss, qf2_a_values = critic_loss(qf2, data, next_actions, next_log_pi, target, alpha, args.gamma)",
+    "        qf_loss.backward()",
+    '            "log_alpha": log_alpha}',
+    '    optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "a_optimizer": a_optimizer}',
+    '    model_keys = ("actor", "qf1", "qf2")',
+]  # fmt: skip
+
+
+def test_sac_bc_changes_only_its_own_lines_of_sac():
+    removed = [line[1:] for line in diff_u("sac.py", "sac_bc.py") if line.startswith("-")]
+    assert removed == SAC_BC_CHANGES, (
+        "`diff -u sac.py sac_bc.py` changes other lines of sac.py than SAC + BC's own: "
+        f"{[line for line in removed if line not in SAC_BC_CHANGES][:3]} (a shared line edited in one file only?)"
+    )
