@@ -301,9 +301,23 @@ def prepare(job):
     return [sys.executable, script, *job["argv"]], False
 
 
-def load_attempts(folder):
+def load_attempts(folder, last_write=None):
+    """The job's attempts so far. One that never got an exit code (its runner was killed) is closed here: its end
+    is the folder's last write before this attempt (`end_estimated`), so its wall time still counts."""
     p = Path(folder) / "attempts.json"
-    return json.loads(p.read_text()) if p.exists() else []
+    attempts = json.loads(p.read_text()) if p.exists() else []
+    for a in attempts:
+        if "rc" not in a and last_write is not None:
+            start = calendar.timegm(time.strptime(a["start"], "%Y-%m-%d %H:%M:%S UTC"))
+            a.update(rc=None, end=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(last_write)),
+                     wall_s=round(max(0.0, last_write - start), 1), end_estimated=True)
+    return attempts
+
+
+def last_write(folder):
+    """The newest modification time of the job folder's files (logs, TensorBoard events, checkpoint)."""
+    times = [f.stat().st_mtime for f in Path(folder).rglob("*") if f.is_file() and not f.name.endswith(".json")]
+    return max(times, default=None)
 
 
 def tail(path, n=20):
@@ -333,8 +347,9 @@ class Attempt:
         if job_done(self.job):
             self.release()
             return False
+        written = last_write(self.folder)  # before prepare(), which may delete a half run
         self.cmd, self.resumed = prepare(self.job)
-        self.attempts = load_attempts(self.folder)
+        self.attempts = load_attempts(self.folder, written)
         self.record = {"cmd": self.cmd, "cwd": str(self.folder), "resumed": self.resumed,
                        "start": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
                        **script_identity(self.job["script"]), **provenance()}

@@ -1,6 +1,7 @@
 """benchmarks/sweep.py: bad flags, the job lists, resume after a kill (no finished run redone), the submitit path
 under submitit's LocalExecutor, and the report's numbers against an independent computation."""
 
+import calendar
 import json
 import math
 import os
@@ -302,3 +303,23 @@ def test_submitit_checkpoint_stops_the_script_and_the_requeued_job_resumes(tmp_p
     assert result["attempts"][1]["cmd"][2:4] == ["--resume", "runs/r"] and result["attempts"][0]["rc"] == 143
     assert result["wall_s"] == round(sum(a["wall_s"] for a in result["attempts"]), 1)  # a resumed run: both parts
     assert not (folder / "runs" / "r" / "checkpoint.pt").exists()  # a finished run keeps no checkpoint
+
+
+def test_an_attempt_whose_runner_was_killed_is_closed_with_its_last_write(tmp_path):
+    """A runner killed with SIGKILL leaves an attempt without exit code; the next one closes it at the folder's last
+    write, so the run's wall time still counts that part."""
+    folder = tmp_path / "seed1"
+    (folder / "runs" / "r").mkdir(parents=True)
+    start = calendar.timegm(time.strptime("2026-12-15 01:00:00", "%Y-%m-%d %H:%M:%S"))
+    (folder / "attempts.json").write_text(json.dumps([{"start": "2026-12-15 01:00:00 UTC", "resumed": False}]))
+    events = folder / "runs" / "r" / "events.out.tfevents.1"
+    events.write_text("x")
+    os.utime(events, (start + 600, start + 600))
+    (folder / "stdout.log").write_text("step=5000")
+    os.utime(folder / "stdout.log", (start + 590, start + 590))
+    os.utime(folder / "attempts.json", (start + 5000, start + 5000))  # the journal itself does not count
+    attempts = sweep.load_attempts(folder, sweep.last_write(folder))
+    assert attempts[0]["rc"] is None and attempts[0]["end_estimated"] is True
+    assert attempts[0]["wall_s"] == 600.0 and attempts[0]["end"] == "2026-12-15 01:10:00 UTC"
+    assert sweep.run_wall_s(attempts + [{"resumed": True, "wall_s": 100.0}]) == 700.0
+    assert "rc" not in sweep.load_attempts(folder)[0]  # without a last write (reading only): left as it is
