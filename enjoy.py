@@ -8,6 +8,8 @@ from the flags the file stores ("args"), so only the file is needed. One line of
     python enjoy.py runs/<run>/checkpoint.pt --capture-video    # MP4s in runs/<run>/videos/enjoy/
 """
 
+import contextlib
+import io
 import logging
 import os
 import random
@@ -49,6 +51,24 @@ def fail(message):
     """Bad input: one line on stderr and exit code 2, before any work is done."""
     print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
     sys.exit(2)
+
+
+def parse_flags(cls, **kwargs):
+    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box)."""
+    if any(a in ("-h", "--help") for a in sys.argv[1:]):
+        return tyro.cli(cls, **kwargs)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            flags = tyro.cli(cls, **kwargs)
+    except SystemExit as e:
+        if not e.code:
+            raise
+        lines = [line.strip(" │╭╮╰╯─|+-") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
+        lines = [line for line in lines if line and not line.startswith(("For full helptext", "Argument helptext"))]
+        fail(f"{lines[1] if len(lines) > 1 else 'cannot parse the command line'} (see --help)")
+    sys.stderr.write(captured.getvalue())
+    return flags
 
 
 def first_line(error):
@@ -258,7 +278,7 @@ def video_env(env, args, env_id):
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_flags(Args)
     if args.episodes <= 0:
         fail(f"--episodes must be > 0, got {args.episodes}")
     if args.seed < 0 or args.threads < 0:

@@ -7,7 +7,9 @@ A 3x256 ReLU critic `Q(s,a) = phi_theta(s,a) . w + b` learns Q^pi of the determi
 Usage: python fqe_offline.py --dataset datasets/tiny_chain.npz --algo doubel --target-every 1 --lam 1.0
 """
 
+import contextlib
 import copy
+import io
 import json
 import math
 import os
@@ -80,6 +82,24 @@ def fail(msg):
     """The one-line bad-input exit of every script: `<script>: error: <what>` on stderr, exit code 2."""
     print(f"fqe_offline.py: error: {msg}", file=sys.stderr)
     raise SystemExit(2)
+
+
+def parse_flags(cls, **kwargs):
+    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box)."""
+    if any(a in ("-h", "--help") for a in sys.argv[1:]):
+        return tyro.cli(cls, **kwargs)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            flags = tyro.cli(cls, **kwargs)
+    except SystemExit as e:
+        if not e.code:
+            raise
+        lines = [line.strip(" │╭╮╰╯─|+-") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
+        lines = [line for line in lines if line and not line.startswith(("For full helptext", "Argument helptext"))]
+        fail(f"{lines[1] if len(lines) > 1 else 'cannot parse the command line'} (see --help)")
+    sys.stderr.write(captured.getvalue())
+    return flags
 
 
 def check_args(args):
@@ -358,7 +378,7 @@ def evaluate(algo, critic, aux, tensors, gamma, chunk=8192):
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_flags(Args)
     check_args(args)
     data = load_dataset(args.dataset)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")

@@ -15,7 +15,9 @@ its PPO: `--from-snapshots <that folder>` makes the datasets from it without tra
 Usage: python datasets/collect.py --env-id Hopper-v4 --total-timesteps 1000000
 """
 
+import contextlib
 import glob
+import io
 import json
 import math
 import os
@@ -241,6 +243,24 @@ def fail(msg):
     raise SystemExit(2)
 
 
+def parse_flags(cls, **kwargs):
+    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box)."""
+    if any(a in ("-h", "--help") for a in sys.argv[1:]):
+        return tyro.cli(cls, **kwargs)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            flags = tyro.cli(cls, **kwargs)
+    except SystemExit as e:
+        if not e.code:
+            raise
+        lines = [line.strip(" │╭╮╰╯─|+-") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
+        lines = [line for line in lines if line and not line.startswith(("For full helptext", "Argument helptext"))]
+        fail(f"{lines[1] if len(lines) > 1 else 'cannot parse the command line'} (see --help)")
+    sys.stderr.write(captured.getvalue())
+    return flags
+
+
 NOTED = set()
 
 
@@ -359,7 +379,7 @@ def load_snapshots(folder):
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_flags(Args)
     check_args(args)
     torch.set_num_threads(args.threads)
     random.seed(args.seed)
