@@ -8,7 +8,9 @@ The residual trains the features phi_theta through both Q(s,a) and max_a' Q(s',a
     python dqn_doubel.py --resume runs/<run>            # continue a stopped run exactly, from its checkpoint
 """
 
+import contextlib
 import importlib.util
+import io
 import logging
 import math
 import os
@@ -251,6 +253,24 @@ class Diverged(Exception):
     """A non-finite value: the run stops, keeps its logs and its last good checkpoint, and exits with DIVERGED."""
 
 
+def parse_flags(cls, **kwargs):
+    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box)."""
+    if any(a in ("-h", "--help") for a in sys.argv[1:]):
+        return tyro.cli(cls, **kwargs)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            flags = tyro.cli(cls, **kwargs)
+    except SystemExit as e:
+        if not e.code:
+            raise
+        lines = [line.strip(" │╭╮╰╯─|+-") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
+        lines = [line for line in lines if line and not line.startswith(("For full helptext", "Argument helptext"))]
+        fail(f"{lines[1] if len(lines) > 1 else 'cannot parse the command line'} (see --help)")
+    sys.stderr.write(captured.getvalue())
+    return flags
+
+
 def check_common(args):
     """The checks every script shares: finite floats, gamma, learning rate, seed, run name, checkpoint cadence."""
     for name, value in vars(args).items():
@@ -413,7 +433,7 @@ def resume_args(ckpt, run_dir):
         stored = Args(**dict(ckpt["args"], resume=run_dir))
     except TypeError:
         fail(f"--resume {run_dir}: checkpoint.pt has flags this {os.path.basename(__file__)} does not know")
-    args = tyro.cli(Args, default=stored)  # the command line parsed again, over the stored flags
+    args = parse_flags(Args, default=stored)  # the command line parsed again, over the stored flags
     for key, value in vars(args).items():
         if value != getattr(stored, key):
             fail(f"--{key.replace('_', '-')} {value} contradicts the run being resumed ({getattr(stored, key)})")
@@ -472,7 +492,7 @@ def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_flags(Args)
     ckpt = load_checkpoint(args.resume) if args.resume is not None else None
     args = resume_args(ckpt, args.resume) if ckpt is not None else args
     if args.capture_video:

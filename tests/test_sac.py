@@ -1,6 +1,7 @@
 """The SAC family: gradient masking, equivalences, determinism, episode boundaries, end-to-end runs, learning,
 bad input. The gradient tests import the scripts' own loss functions."""
 
+import importlib.util
 import os
 import runpy
 import signal
@@ -545,3 +546,25 @@ def test_the_machinery_block_is_identical_in_every_training_script():
         start, end = text.index("# --- machinery:"), text.index("# --- end of machinery")
         blocks.add(text[start:end])
     assert len(blocks) == 1 and "def save_checkpoint" in blocks.pop()
+
+
+PARSED_SCRIPTS = ["sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py", "dqn.py", "dqn_doubel.py",
+                  "fqe_offline.py", "enjoy.py", "datasets/collect.py"]
+
+
+@pytest.mark.parametrize("script", PARSED_SCRIPTS)
+@pytest.mark.parametrize("argv,message", [(["--no-such-flag", "1"], "Unrecognized options: --no-such-flag, 1"),
+                                          (["--seed", "abc"], "Error parsing --seed")])
+def test_a_flag_that_cannot_be_parsed_is_one_line(capsys, monkeypatch, script, argv, message):
+    """tyro draws a box for a flag it cannot parse; every script turns it into its one line and exit 2."""
+    name = os.path.basename(script)
+    spec = importlib.util.spec_from_file_location(f"parsed_{name[:-3]}", ROOT / script)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)  # tyro reads the flags' docstrings from the module's source
+    spec.loader.exec_module(module)
+    module = vars(module)
+    positional = ["model.pt"] if script == "enjoy.py" else []
+    monkeypatch.setattr(sys, "argv", [script, *positional, *argv])
+    exits_2_with_one_line(capsys, lambda: module["parse_flags"](module["Args"]), name, message)
+    monkeypatch.setattr(sys, "argv", [script, *positional, "--seed", "3"])
+    assert module["parse_flags"](module["Args"]).seed == 3  # what parses is parsed as tyro parses it
