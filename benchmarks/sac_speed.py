@@ -380,7 +380,7 @@ def report(args, prov, results, loads, busy_before, rounds_done):
             name = p if p.startswith(SB3) else f"`{p}`"
             lines.append(f"| {name} | {median[p]:.1f} | {', '.join(f'{v:.1f}' for v in value[p])} | {vs_sb3} "
                          f"| {vs_sac} |")
-    lines += ["", "Targets (issue 12): `sac.py` >= 2x and `sac_doubel.py` >= 1.5x stable-baselines3; DouBel <= 1.2x "
+    lines += ["", "Our speed targets: `sac.py` >= 2x and `sac_doubel.py` >= 1.5x stable-baselines3; DouBel <= 1.2x "
               "and DouBel (NB) <= 1.35x the time per step of `sac.py` (the paper, App. A.1: ~1.2x and ~1.5x)."]
     return "\n".join(lines) + "\n"
 
