@@ -129,6 +129,9 @@ PAPER_TABLE2 = {
 
 @dataclass
 class Args:
+    """Runs a grid of training runs, resumably, here or on SLURM. The grids, the folders and the committed study:
+    the top of benchmarks/sweep.py; the report it writes: benchmarks/results/sample_efficiency.md."""
+
     grid: str = "walker-must"
     """named grid: walker-must, hopper-should, lam-sweep, paper, tiny"""
     variants: tuple[str, ...] = ()
@@ -140,7 +143,7 @@ class Args:
     workers: int = 1
     """runs at a time (local and submitit-local launchers), one thread each"""
     seeds: tuple[int, ...] = ()
-    """run only these seeds of the grid (default: all of them)"""
+    """run only these seeds of the grid (empty: all of them)"""
     launcher: str = "local"
     """local (a subprocess pool here), submitit-local (submitit's LocalExecutor here) or slurm (submitit)"""
     raw_dir: str = "runs_benchmark/sweep_raw"
