@@ -1,6 +1,7 @@
 """The documentation cannot go stale: the walkthrough quotes the real diffs, the README's commands exist, the
 contracts the code points to are in the repository."""
 
+import importlib.util
 import os
 import re
 import shutil
@@ -264,3 +265,14 @@ def test_sac_bc_changes_only_its_own_lines_of_sac():
         "`diff -u sac.py sac_bc.py` changes other lines of sac.py than SAC + BC's own: "
         f"{[line for line in removed if line not in SAC_BC_CHANGES][:3]} (a shared line edited in one file only?)"
     )
+
+
+def test_readme_smoke_table_is_what_the_smoke_benchmark_measures():
+    """The README's smoke commands are benchmarks/smoke_times.py's, in order: its numbers come from that script."""
+    spec = importlib.util.spec_from_file_location("smoke_times", ROOT / "benchmarks" / "smoke_times.py")
+    smoke = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(smoke)
+    text = README.read_text()
+    table = text[text.index("| script | smoke command |"):].split("\n\n")[0].splitlines()[2:]
+    assert [re.search(r"`([^`]+)`", row).group(1) for row in table] == [cmd for _, cmd in smoke.SMOKE]
+    assert "benchmarks/results/smoke_times.md" in text
