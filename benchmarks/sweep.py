@@ -748,10 +748,15 @@ def table2_cell(env, variant):
     return row[TABLE2_COLUMNS.index(variant)]
 
 
+def num(x, digits=0):
+    """x rounded for a table, never "-0"."""
+    return f"{round(x, digits) + 0.0:.{digits}f}"
+
+
 def fmt(m, h, digits=0):
     if not np.isfinite(m):
         return "-"
-    return f"{m:.{digits}f} ± {h:.{digits}f}" if np.isfinite(h) else f"{m:.{digits}f} (n=1)"
+    return f"{num(m, digits)} ± {num(h, digits)}" if np.isfinite(h) else f"{num(m, digits)} (n=1)"
 
 
 def late_bellman(scalars, frac=0.5):
@@ -919,7 +924,7 @@ def write_report(args, command):
                 steps = sorted({f[0] for _, f in fe})
                 m, h = mean_ci(vals)
                 iq, lo, hi = iqm_ci(vals) if vals else (float("nan"),) * 3
-                iq_s = f"{iq:.0f} [{lo:.0f}, {hi:.0f}]" if np.isfinite(lo) else (f"{iq:.0f}" if vals else "-")
+                iq_s = f"{num(iq)} [{num(lo)}, {num(hi)}]" if np.isfinite(lo) else (num(iq) if vals else "-")
                 div = {r[0]["seed"]: r[1].get("diverged_line", "diverged") for r in rs if r[1].get("diverged")}
                 diverged_notes += [f"{lab} seed {s}: {line.strip()}" for s, line in sorted(div.items())]
                 per = ", ".join(f"{s}: {f[1]:.0f}{'†' if s in div else ''}" for s, f in sorted(fe, key=lambda t: t[0]))
