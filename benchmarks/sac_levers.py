@@ -6,6 +6,8 @@ of both target critics, the actor and temperature step, Polyak targets), on rand
 - `eager`: as the script runs it;
 - `compile`: the two loss functions under torch.compile (forward and backward compiled by AOTAutograd; the
   backward call, Adam and the target update stay eager);
+- `compile (whole update)`: torch.compile of the whole update function, what the scripts' `--compile` does (its
+  graph breaks at each `backward`);
 - `bf16`: fp32 matmuls whose inputs oneDNN rounds to bf16 (`torch.backends.mkldnn.matmul.fp32_precision`, what
   the scripts' `--bf16` sets), where the CPU has bf16 units;
 - `bf16 + compile`.
@@ -31,7 +33,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import ROOT, fail, provenance  # noqa: E402
 
-VARIANTS = ("eager", "compile", "bf16", "bf16 + compile")
+VARIANTS = ("eager", "compile", "compile (whole update)", "bf16", "bf16 + compile")
 
 
 @dataclass
@@ -96,7 +98,7 @@ def time_update(variant, updates):
         qf_pi = torch.min(qf1(data.observations, actions_pi), qf2(data.observations, actions_pi)).view(-1)
         return (alpha * log_pi - qf_pi).mean() - (log_alpha * (log_pi - 1.0).detach()).mean()
 
-    if "compile" in variant:
+    if "compile" in variant and "whole" not in variant:
         critic_losses, actor_losses = torch.compile(critic_losses), torch.compile(actor_losses)
 
     def update(data):
@@ -115,6 +117,8 @@ def time_update(variant, updates):
             for param, target_param in zip(qf_params, qf_target_params):
                 target_param.lerp_(param, 0.005)
 
+    if "whole" in variant:
+        update = torch.compile(update)
     batches = [lib.Batch(torch.randn(batch, obs_dim), torch.rand(batch, act_dim) * 2 - 1, torch.randn(batch, obs_dim),
                          torch.randn(batch), torch.zeros(batch)) for _ in range(50)]
     for i in range(60):
