@@ -264,9 +264,12 @@ def parse_flags(cls, **kwargs):
     except SystemExit as e:
         if not e.code:
             raise
-        lines = [line.strip(" │╭╮╰╯─|+-") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
-        lines = [line for line in lines if line and not line.startswith(("For full helptext", "Argument helptext"))]
-        fail(f"{lines[1] if len(lines) > 1 else 'cannot parse the command line'} (see --help)")
+        rows = [line.strip(" │╭╮╰╯─|+") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
+        rule = [not row.strip("-") for row in rows]  # empty, or the box's ASCII rule
+        text = [i for i, r in enumerate(rule) if not r]  # title, message lines (wrapped), helptext lines
+        start = text[1] if len(text) > 1 else len(rows)
+        end = next((i for i in range(start, len(rows)) if rule[i]), len(rows))  # the message ends at a rule
+        fail(f"{' '.join(rows[start:end]) or 'cannot parse the command line'} (see --help)")
     sys.stderr.write(captured.getvalue())
     return flags
 

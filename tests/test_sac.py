@@ -553,8 +553,13 @@ PARSED_SCRIPTS = ["sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py", "d
 
 
 @pytest.mark.parametrize("script", PARSED_SCRIPTS)
-@pytest.mark.parametrize("argv,message", [(["--no-such-flag", "1"], "Unrecognized options: --no-such-flag, 1"),
-                                          (["--seed", "abc"], "Error parsing --seed")])
+@pytest.mark.parametrize("argv,message", [
+    (["--no-such-flag", "1"], "Unrecognized options: --no-such-flag, 1"),
+    (["--seed", "abc"], "Error parsing --seed"),
+    # a message that tyro wraps inside its box comes back whole (the value is on the box's second line)
+    (["--seed", "1e6"], "invalid literal for int() with base 10: '1e6' (see --help)"),
+    (["--no-such-flag-" + "a" * 30, "1", "--other-" + "b" * 40, "2"], f"--other-{'b' * 40}, 2 (see --help)"),
+])  # fmt: skip
 def test_a_flag_that_cannot_be_parsed_is_one_line(capsys, monkeypatch, script, argv, message):
     """tyro draws a box for a flag it cannot parse; every script turns it into its one line and exit 2."""
     name = os.path.basename(script)
@@ -568,3 +573,14 @@ def test_a_flag_that_cannot_be_parsed_is_one_line(capsys, monkeypatch, script, a
     exits_2_with_one_line(capsys, lambda: module["parse_flags"](module["Args"]), name, message)
     monkeypatch.setattr(sys, "argv", [script, *positional, "--seed", "3"])
     assert module["parse_flags"](module["Args"]).seed == 3  # what parses is parsed as tyro parses it
+
+
+def test_enjoy_without_its_path_says_so_in_one_line(capsys, monkeypatch):
+    import enjoy
+
+    monkeypatch.setattr(sys, "argv", ["enjoy.py"])
+    exits_2_with_one_line(capsys, lambda: enjoy.parse_flags(enjoy.Args), "enjoy.py", "PATH a model.pt")
+    monkeypatch.setattr(sys, "argv", ["enjoy.py", "--help"])  # --help is tyro's own, exit 0
+    with pytest.raises(SystemExit) as stopped:
+        enjoy.parse_flags(enjoy.Args)
+    assert stopped.value.code == 0 and "usage: enjoy.py" in capsys.readouterr().out
