@@ -6,8 +6,8 @@ of both target critics, the actor and temperature step, Polyak targets), on rand
 - `eager`: as the script runs it;
 - `compile`: the two loss functions under torch.compile (forward and backward compiled by AOTAutograd; the
   backward call, Adam and the target update stay eager);
-- `compile (whole update)`: torch.compile of the whole update function, what the scripts' `--compile` does (its
-  graph breaks at each `backward`);
+- `compile (whole update)`: torch.compile of the whole update function, as the scripts' `--compile` does (its
+  graph breaks at each `backward`; here the Polyak update is inside it, in the scripts it follows it);
 - `bf16`: fp32 matmuls whose inputs oneDNN rounds to bf16 (`torch.backends.mkldnn.matmul.fp32_precision`, what
   the scripts' `--bf16` sets), where the CPU has bf16 units;
 - `bf16 + compile`.
@@ -171,6 +171,8 @@ def main(args):
     if unknown:
         fail(f"unknown variant(s) {unknown} (known: {', '.join(VARIANTS)})")
     variants = [v for v in args.variants if "bf16" not in v or bf16_supported()]
+    if not variants:
+        fail("no variant left to time: this CPU has no bf16 units")
     if args.out and Path(args.out).exists() and not args.overwrite:
         fail(f"{args.out} exists; pass --overwrite to replace it")
     if args.out and not os.access(Path(args.out).resolve().parent, os.W_OK):
@@ -188,13 +190,13 @@ def main(args):
             print(f"round {r + 1}/{args.rounds}: {v:16s} {times[v][-1]:.2f} ms per update", flush=True)
     shapes = matmul_us()
     command = "python benchmarks/sac_levers.py " + " ".join(sys.argv[1:])
-    base = statistics.median(times[variants[0]])
+    base = statistics.median(times[variants[0]])  # the first variant timed (`eager` unless --variants says otherwise)
     out = ["# Speed levers of a SAC update on the CPU", "", f"Command: `{command}`  ",
            f"Commit `{prov['commit']}`; {prov['machine']}; Python {prov['python']}, torch {prov['torch']}; "
            f"{prov['date']}; 1-minute load average at the end {os.getloadavg()[0]:.2f}.  ",
            f"sac.py's update (2 critics, actor, temperature, Polyak targets) on random batches of Hopper-v4's shapes, "
            f"batch 256, one thread; {args.updates} timed updates per variant and round, {args.rounds} rounds in turn.",
-           "", "| variant | CPU ms per update (median) | each round | vs `eager` |", "|---|---|---|---|"]
+           "", f"| variant | CPU ms per update (median) | each round | vs `{variants[0]}` |", "|---|---|---|---|"]
     for v in variants:
         m = statistics.median(times[v])
         out.append(f"| {v} | {m:.2f} | {', '.join(f'{t:.2f}' for t in times[v])} | {base / m:.2f}x |")

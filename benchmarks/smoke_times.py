@@ -4,7 +4,7 @@ Runs every smoke command of the README (SMOKE below; tests/test_docs.py checks t
 one after the other, each in a fresh temporary folder with one thread, and reports its CPU time (user + sys of
 the child, what a step costs) and wall time (what this machine took, other jobs included). Then the rate behind
 the README's time estimate for the paper's main run: `sac_doubel.py` on Walker2d-v4, environment steps per
-CPU-second between learning steps 2000 and 6000.
+CPU-second between environment steps 2000 and 6000 (learning starts at 1000).
 
     python benchmarks/smoke_times.py                                  # prints the table
     python benchmarks/smoke_times.py --out runs_benchmark/smoke_times.md

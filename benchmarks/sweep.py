@@ -188,17 +188,34 @@ def slug(text):
     return re.sub(r"[^A-Za-z0-9.-]+", "_", text.replace("--", "").replace("+", "plus")).strip("_")
 
 
+def is_custom(args):
+    """Whether the flags make a grid of their own (other variants, environments or budget than the named grid)."""
+    base = GRIDS[args.grid]
+    return bool(args.variants or args.envs) or args.total_timesteps not in (0, base.total_timesteps)
+
+
 def selected_grid(args):
-    """The named grid, with --variants, --envs, --seeds and --total-timesteps applied: (folder name, Grid)."""
-    grid = GRIDS[args.grid]
-    if not (args.variants or args.envs or args.total_timesteps):
-        return args.grid, grid
-    grid = replace(grid, variants=args.variants or grid.variants, envs=args.envs or grid.envs,
-                   seeds=args.seeds or grid.seeds, total_timesteps=args.total_timesteps or grid.total_timesteps)
-    if args.variants or args.envs:  # not the named grid any more: folders of its own, named by the budget
-        return f"custom-{grid.total_timesteps}steps", grid
-    changed = grid.total_timesteps != GRIDS[args.grid].total_timesteps
-    return (f"{args.grid}-{grid.total_timesteps}steps" if changed else args.grid), grid
+    """(folder name, Grid, the --grid ... flags that rebuild it): the named grid, or one of the flags' own.
+
+    Own variants or environments make `custom-<N>steps` (the named grid's per-variant overrides and common flags are
+    dropped: they belong to its variants); another budget alone makes `<grid>-<N>steps`. --seeds picks seeds of a
+    named grid, and sets the seeds of an own grid."""
+    base = GRIDS[args.grid]
+    if not is_custom(args):
+        return args.grid, base, f"--grid {args.grid}"
+    own = bool(args.variants or args.envs)
+    grid = replace(base, variants=args.variants or base.variants, envs=args.envs or base.envs,
+                   seeds=args.seeds or base.seeds, total_timesteps=args.total_timesteps or base.total_timesteps,
+                   **({"overrides": ((),), "common_flags": ()} if own else {}))
+    flags = [f"--grid {args.grid}"]
+    flags += ["--variants " + " ".join(f"'{v}'" if " " in v else v for v in args.variants)] if args.variants else []
+    flags += ["--envs " + " ".join(args.envs)] if args.envs else []
+    flags += ["--seeds " + " ".join(map(str, grid.seeds)), f"--total-timesteps {grid.total_timesteps}"]
+    name = f"custom-{grid.total_timesteps}steps" if own else f"{args.grid}-{grid.total_timesteps}steps"
+    return name, grid, " ".join(flags)
+
+
+GRID_FLAGS = {}  # folder name of a grid -> the --grid ... flags that rebuild it (the report's commands)
 
 
 def stale_job(job):
@@ -206,8 +223,13 @@ def stale_job(job):
     p = Path(job["folder"]) / "attempts.json"
     if not p.exists():
         return None
-    first = (json.loads(p.read_text()) or [{}])[0].get("cmd", [])
-    return None if first[2:] == job["argv"] else " ".join(first[1:])
+    first = (json.loads(p.read_text()) or [{}])[0].get("cmd")
+    if not first:  # nothing to compare with (a journal written by hand, or by an older runner)
+        return None
+    argv = first[2:]
+    if argv[:1] == ["--resume"]:  # a first attempt that resumed (its journal was lost): compare what follows
+        argv = argv[2:]
+    return None if argv == job["argv"] else " ".join(first[1:])
 
 
 def list_jobs(grid_name, grid, raw_dir, seeds=()):
@@ -893,7 +915,8 @@ def write_report(args, command):
                    "remaining runs land; with fewer than 2 runs a variant has no CI."
                    if partial else f"All {total} runs finished."), ""]
         if not done:
-            lines += [f"Nothing finished yet. Run: `python benchmarks/sweep.py --grid {g} --workers 2{dirs}`", ""]
+            rerun = f"python benchmarks/sweep.py {GRID_FLAGS.get(g, '--grid ' + g)} --workers 2{dirs}"
+            lines += [f"Nothing finished yet. Run: `{rerun}`", ""]
             lines += progress_lines(grid, jobs)
             continue
         commits = sorted({r[1]["commit"] for rs in runs.values() for r in rs})
@@ -927,7 +950,7 @@ def write_report(args, command):
                 iq_s = f"{num(iq)} [{num(lo)}, {num(hi)}]" if np.isfinite(lo) else (num(iq) if vals else "-")
                 div = {r[0]["seed"]: r[1].get("diverged_line", "diverged") for r in rs if r[1].get("diverged")}
                 diverged_notes += [f"{lab} seed {s}: {line.strip()}" for s, line in sorted(div.items())]
-                per = ", ".join(f"{s}: {f[1]:.0f}{'†' if s in div else ''}" for s, f in sorted(fe, key=lambda t: t[0]))
+                per = ", ".join(f"{s}: {num(f[1])}{'†' if s in div else ''}" for s, f in sorted(fe, key=lambda t: t[0]))
                 nan = any(not np.isfinite(v) for v in vals)
                 lines.append(f"| {lab} | {len(vals)} ({','.join(str(s) for s, _ in sorted(fe))}) | "
                              f"{','.join(f'{s:,}' for s in steps) or '-'} | {fmt(m, h)}{' NaN!' if nan else ''} | "
@@ -946,7 +969,7 @@ def write_report(args, command):
                 if what == "return":
                     ci = diff_ci(finals[a], finals[b])
                     nums = (f"{a} {fmt(*mean_ci(finals[a]))} vs {b} {fmt(*mean_ci(finals[b]))}"
-                            + (f", difference {ci[0]:.0f} [{ci[1]:.0f}, {ci[2]:.0f}]" if ci else ""))
+                            + (f", difference {num(ci[0])} [{num(ci[1])}, {num(ci[2])}]" if ci else ""))
                     lines.append(f"- {a} > {b} (final return): {verdict(ci)}. {nums}. Paper: {evidence}.")
                 else:
                     la = [x for x in (late_bellman(r[2]) for r in runs.get((env, a), [])) if x is not None]
@@ -1011,7 +1034,8 @@ def write_report(args, command):
         todo = [j for j in jobs if not job_done(j)]
         lines += progress_lines(grid, todo)
         if todo:
-            lines += [f"Still to run ({len(todo)}): `python benchmarks/sweep.py --grid {g} --workers 2{dirs}` "
+            rerun = f"python benchmarks/sweep.py {GRID_FLAGS.get(g, '--grid ' + g)} --workers 2{dirs}"
+            lines += [f"Still to run ({len(todo)}): `{rerun}` "
                       "(resumes; `--dry-run` lists them).", ""]
     lines += ["## The other grids", "",
               f"- `python benchmarks/sweep.py --grid walker-must --workers 2{dirs}`: the must grid (25 runs), "
@@ -1089,9 +1113,8 @@ def check_args(args):
         fail(f"unknown environment(s) {bad_env} (not in Gymnasium's registry)")
     if args.total_timesteps < 0 or any(s < 0 for s in args.seeds):
         fail(f"--total-timesteps and --seeds must be >= 0, got {args.total_timesteps} and {list(args.seeds)}")
-    custom = args.variants or args.envs or args.total_timesteps
     bad = [s for s in args.seeds if s not in GRIDS[args.grid].seeds]
-    if bad and not custom:
+    if bad and not is_custom(args):
         seeds = GRIDS[args.grid].seeds
         fail(f"--seeds {bad} not in grid {args.grid} (seeds {seeds[0]}-{seeds[-1]}; any seeds with --variants, "
              "--envs or --total-timesteps)")
@@ -1122,7 +1145,7 @@ def gym_registry():
 def main():
     args = tyro.cli(Args)
     check_args(args)
-    name, grid = selected_grid(args)
+    name, grid, GRID_FLAGS[name] = selected_grid(args)
     GRIDS[name] = grid
     args.grid = name  # a grid with another budget has its own folders, and the report covers it alone
     jobs = list_jobs(args.grid, grid, args.raw_dir, args.seeds)

@@ -3,6 +3,7 @@ refused before the PPO, output that never replaces a file unasked, snapshots kep
 
 import importlib.util
 import json
+import shutil
 import subprocess
 
 import gymnasium as gym
@@ -254,9 +255,11 @@ def test_tiny_chain_is_remade_only_when_asked(run_script, tmp_path):
         assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
 
 
-def test_collect_all_needs_overwrite_to_replace_the_committed_datasets():
-    before = {p: p.stat().st_mtime_ns for p in (ROOT / "datasets").glob("*.npz")}
-    p = subprocess.run(["bash", str(ROOT / "datasets" / "collect_all.sh"), "Hopper-v4=1000"], capture_output=True,
-                       text=True, cwd=ROOT, timeout=60)
+def test_collect_all_needs_overwrite_to_replace_the_committed_datasets(tmp_path):
+    """Run on a copy (its `cd "$(dirname "$0")/.."` lands in tmp_path), so a broken guard cannot touch the real ones."""
+    (tmp_path / "datasets").mkdir()
+    shutil.copy(ROOT / "datasets" / "collect_all.sh", tmp_path / "datasets")
+    p = subprocess.run(["bash", str(tmp_path / "datasets" / "collect_all.sh"), "Hopper-v4=1000"], capture_output=True,
+                       text=True, cwd=tmp_path, timeout=60)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--overwrite" in p.stderr, p.stderr
-    assert {q: q.stat().st_mtime_ns for q in (ROOT / "datasets").glob("*.npz")} == before
+    assert sorted(q.name for q in tmp_path.rglob("*")) == ["collect_all.sh", "datasets"]  # nothing made

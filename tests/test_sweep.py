@@ -6,6 +6,7 @@ import json
 import math
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -93,6 +94,18 @@ def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_stud
     assert all(f"{tmp_path}/raw/custom-20000steps/" in j for j in jobs)
     p = run_sweep("--grid", "walker-must", "--total-timesteps", "3000", "--dry-run", "--raw-dir", tmp_path / "raw")
     assert p.stdout.startswith("# grid walker-must-3000steps: 25 jobs"), p.stdout  # never the 100K runs' folders
+    p = run_sweep("--grid", "lam-sweep", "--variants", "SAC", "--envs", "Hopper-v4", "--total-timesteps", "2000",
+                  "--dry-run", "--raw-dir", tmp_path / "raw")  # the named grid's --lam overrides are not SAC's
+    assert p.stdout.startswith("# grid custom-2000steps: 3 jobs") and "--lam" not in p.stdout, p.stdout
+    p = run_sweep("--grid", "walker-must", "--total-timesteps", "100000", "--seeds", "1", "--dry-run", "--raw-dir",
+                  tmp_path / "raw")  # the grid's own budget: the named grid, seed 1 of it
+    assert p.stdout.startswith("# grid walker-must: 5 jobs"), p.stdout
+    # the command the report prints for an own grid rebuilds it
+    args = sweep.Args(grid="walker-must", variants=("SAC (T10)",), envs=("Hopper-v4",), seeds=(4,), total_timesteps=900)
+    name, grid, flags = sweep.selected_grid(args)
+    p = run_sweep(*shlex.split(flags), "--dry-run", "--raw-dir", tmp_path / "raw")
+    assert name == "custom-900steps" and p.stdout.startswith("# grid custom-900steps: 1 jobs"), (flags, p.stderr)
+    assert "--seed 4 --total-timesteps 900 --threads 1 --target-every 10" in p.stdout
     # no flags: runs_benchmark/ (git-ignored), not the committed benchmarks/results/
     p = run_sweep("--grid", "walker-must", "--dry-run")
     assert p.returncode == 0 and f"{ROOT}/runs_benchmark/sweep_raw/walker-must/SAC/" in p.stdout, p.stdout
