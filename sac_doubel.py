@@ -45,7 +45,7 @@ class Args:
     threads: int = 1
     """torch CPU threads (0: torch's default, all cores); 1 keeps a run fast when other jobs share the cores"""
     compile: bool = False
-    """torch.compile the update (measured no faster on a 2-core CPU: benchmarks/results/sac_levers.md)"""
+    """torch.compile the update (about 1.1x on a 2-core CPU after 10-20 s: benchmarks/results/sac_levers.md)"""
     bf16: bool = False
     """matmuls in bf16 on CPUs with bf16 units (AMX, AVX512-BF16); weights, activations, Adam stay fp32"""
     save_model: bool = False
