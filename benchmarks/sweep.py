@@ -748,6 +748,16 @@ def final_eval(scalars):
     return pts[-1] if pts else None
 
 
+def late_return(scalars, frac=0.2):
+    """Mean of eval/episodic_return over the evaluations in the last `frac` of the run (steps >= (1 - frac) x the last
+    evaluated step): for a 100K-step run evaluated every 10K, the 80K, 90K and 100K evaluations (15 episodes)."""
+    pts = scalars.get("eval/episodic_return", [])
+    if not pts:
+        return None
+    last = pts[-1][0]
+    return float(np.mean([v for s, v in pts if s >= (1 - frac) * last]))
+
+
 def curve_band(runs, tag):
     """Steps common to every run, with mean and 95% t half-width per step."""
     from scipy import stats
@@ -856,6 +866,25 @@ def progress_lines(grid, todo):
     return out
 
 
+def summary_lines(env, labels, finals, verdicts, budget):
+    """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
+    groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": []}
+    for claim, v in verdicts:
+        key = "hold" if v == "**holds**" else "are undecided" if v.startswith("undecided") else \
+            "do not hold (the opposite is significant)"
+        groups[key].append(claim)
+    seeds = ", ".join(f"{lab} {len(finals[lab])}" for lab in labels)
+    out = [f"**In short** ({env}; finished runs per variant: {seeds}). Of the paper's {len(verdicts)} orderings "
+           "tested here, on the final return (Table 2's statistic) and the Bellman error: "
+           + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()) + "."]
+    pct = [f"{lab} {100 * np.mean(finals[lab]) / float(table2_cell(env, lab).split()[0]):.0f}%" for lab in labels
+           if finals[lab] and table2_cell(env, lab) != "-"]
+    if pct:
+        out[0] += (" Mean final return as a share of the paper's Table 2 mean at 500K steps: " + ", ".join(pct)
+                   + f" (at {budget:,} steps, {budget / 500_000:.0%} of the paper's budget).")
+    return out + [""]
+
+
 def dir_flags(args):
     """The --raw-dir / --out-md flags that reproduce this report's folders (none for the defaults)."""
     flags = []
@@ -937,13 +966,15 @@ def write_report(args, command):
                       "interquartile mean [95% percentile-bootstrap CI] by rliable.", "",
                       "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed | "
                       "paper Table 2, 500K steps, 20 runs |", "|---|---|---|---|---|---|---|"]
-            finals, diverged_notes = {}, []
+            summary_at = len(lines) - 4  # the summary goes under the heading, above the table
+            finals, lates, diverged_notes = {}, {}, []
             for lab in labels:
                 rs = runs.get((env, lab), [])
                 fe = [(r[0]["seed"], final_eval(r[2])) for r in rs]
                 fe = [(s, f) for s, f in fe if f is not None]
                 vals = [f[1] for _, f in fe]
                 finals[lab] = vals
+                lates[lab] = [x for x in (late_return(r[2]) for r in rs) if x is not None]
                 steps = sorted({f[0] for _, f in fe})
                 m, h = mean_ci(vals)
                 iq, lo, hi = iqm_ci(vals) if vals else (float("nan"),) * 3
@@ -964,13 +995,22 @@ def write_report(args, command):
             claims = claims_for(env, labels)
             if claims:
                 lines += ["Orderings the paper claims, at this budget (95% Welch-t CI of the difference of means; "
-                          "holds = CI above 0, does not hold = CI below 0, else undecided):", ""]
+                          "holds = CI above 0, does not hold = CI below 0, else undecided). The verdict is on the "
+                          "final return, Table 2's statistic; the one on the last fifth of the run (less noisy: three "
+                          "evaluations instead of one) is a second look, not counted in the summary:", ""]
+            verdicts = []
             for a, b, what, evidence in claims:
                 if what == "return":
                     ci = diff_ci(finals[a], finals[b])
                     nums = (f"{a} {fmt(*mean_ci(finals[a]))} vs {b} {fmt(*mean_ci(finals[b]))}"
                             + (f", difference {num(ci[0])} [{num(ci[1])}, {num(ci[2])}]" if ci else ""))
+                    late = diff_ci(lates[a], lates[b])
+                    nums += (f". Over the last fifth of the run (each run's mean of its evaluations from 80% of the "
+                             f"budget on): {verdict(late).split(' (')[0]}, {a} {fmt(*mean_ci(lates[a]))} vs {b} "
+                             f"{fmt(*mean_ci(lates[b]))}"
+                             + (f", difference {num(late[0])} [{num(late[1])}, {num(late[2])}]" if late else ""))
                     lines.append(f"- {a} > {b} (final return): {verdict(ci)}. {nums}. Paper: {evidence}.")
+                    verdicts.append((f"{a} > {b}", verdict(ci)))
                 else:
                     la = [x for x in (late_bellman(r[2]) for r in runs.get((env, a), [])) if x is not None]
                     lb = [x for x in (late_bellman(r[2]) for r in runs.get((env, b), [])) if x is not None]
@@ -982,12 +1022,15 @@ def write_report(args, command):
                         nums += (f"; ratio {10 ** ci[0]:.3g}x, 95% CI [{10 ** ci[1]:.3g}x, {10 ** ci[2]:.3g}x] "
                                  "(Welch t on log10)")
                     lines.append(f"- {a} Bellman error > {b}'s: {verdict(ci)}. {nums}. Paper: {evidence}.")
+                    verdicts.append((f"{a}'s Bellman error > {b}'s", verdict(ci)))
             if claims:
                 lines.append("")
+            lines[summary_at:summary_at] = summary_lines(env, labels, finals, verdicts, grid.total_timesteps)
             # figures
             env_tag = slug(env)
             fig_curve = out.parent / f"{stem}_{g}_{env_tag}_returns.png"
-            fig, ax = plt.subplots(figsize=(7, 4.2))
+            fig, (ax, ax_runs) = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+            seen = []  # every run's values: the band of a 2-seed mean (t = 12.7) must not set the axis
             for i, lab in enumerate(labels):
                 rs = runs.get((env, lab), [])
                 band = curve_band(rs, "eval/episodic_return") if rs else None
@@ -996,17 +1039,26 @@ def write_report(args, command):
                 x, m, h = band
                 ax.plot(x, m, color=f"C{i}", label=f"{lab} (n={len(rs)})")
                 ax.fill_between(x, m - h, m + h, color=f"C{i}", alpha=0.2)
-            ax.set_xlabel("environment steps")
+                for k, r in enumerate(rs):
+                    pts = r[2].get("eval/episodic_return", [])
+                    seen += [v for _, v in pts]
+                    ax_runs.plot(*zip(*pts), color=f"C{i}", lw=0.8, alpha=0.8, label=lab if k == 0 else None)
+            if seen:
+                lo, hi = min(seen), max(seen)
+                ax.set_ylim(lo - 0.05 * (hi - lo + 1), hi + 0.05 * (hi - lo + 1))
+            for a, title in ((ax, f"{env}: mean and 95% t CI over seeds ({g})"), (ax_runs, "every run")):
+                a.set_xlabel("environment steps")
+                a.set_title(title)
+                a.grid(alpha=0.3)
             ax.set_ylabel("deterministic eval return")
-            ax.set_title(f"{env}: mean and 95% CI over seeds ({g})")
-            ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
             fig.tight_layout()
             fig.savefig(fig_curve, dpi=90)
             plt.close(fig)
             lines += [f"![learning curves]({fig_curve.name})", "",
                       f"`{fig_curve.name}`: `eval/episodic_return` against environment steps, mean and 95% t band "
-                      "over the seeds (steps every run logged).", ""]
+                      "over the seeds (steps every run logged), the axis limited to the runs' own values; right, "
+                      "every run.", ""]
             be_labels = [lab for lab in labels if lab.startswith(("SAC (T10)", "DouBel")) and "NB" not in lab]
             if any(runs.get((env, lab)) for lab in be_labels):
                 fig_be = out.parent / f"{stem}_{g}_{env_tag}_bellman.png"

@@ -237,7 +237,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     for variant, values in finals.items():
         for seed, final in enumerate(values, 1):
             be = [10.0 ** (3 + seed % 2)] * 4 if variant == "SAC (T10)" else [1.0 + 0.1 * seed] * 4
-            fake_run(raw, "walker-must", variant, seed, [50.0, final / 2, final], be)
+            fake_run(raw, "walker-must", variant, seed, [50.0, final / 3, final / 2, 0.9 * final, final], be)
     fake_run(raw, "walker-must", "DouBel (NB)", 1, [50.0, 70.0], [1.0], total=40_000)  # started, not finished
     (job,) = [j for j in sweep.list_jobs("walker-must", sweep.GRIDS["walker-must"], raw)
               if j["variant"] == "DouBel (NB)" and j["seed"] == 1]
@@ -266,6 +266,18 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert "undecided" in claims["- DouBel > SAC (final return)"]
     assert "**holds**" in claims["- SAC (T10) Bellman error > DouBel's"]
     assert "**does not hold**" not in text
+    # the second look: each run's mean of its evaluations at 80K and 100K (0.9 final and final), Welch's CI
+    a, b = 0.95 * np.array(finals["DouBel"]), 0.95 * np.array(finals["SAC"])
+    va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 3
+    half = stats.t.ppf(0.975, (va + vb) ** 2 / (va**2 / 2 + vb**2 / 2)) * math.sqrt(va + vb)
+    d = a.mean() - b.mean()
+    assert (f"last fifth of the run (each run's mean of its evaluations from 80% of the budget on): undecided, DouBel "
+            f"{a.mean():.0f} ± {stats.t.ppf(0.975, 2) * a.std(ddof=1) / math.sqrt(3):.0f} vs SAC {b.mean():.0f}"
+            ) in claims["- DouBel > SAC (final return)"]
+    assert f"difference {d:.0f} [{d - half:.0f}, {d + half:.0f}]. Paper:" in claims["- DouBel > SAC (final return)"]
+    assert ("6 orderings tested here, on the final return (Table 2's statistic) and the Bellman error: 3 hold "
+            "(DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > DouBel's); 0 do not hold") in text
+    assert f"SAC {100 * 2000 / 2608:.0f}%, SAC (T10) {100 * 850 / 3 / 381:.0f}%" in text
     for png in ("se_walker-must_Walker2d-v4_returns.png", "se_walker-must_Walker2d-v4_bellman.png"):
         assert (tmp_path / png).stat().st_size > 5000
 
