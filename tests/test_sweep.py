@@ -348,3 +348,21 @@ def test_an_attempt_whose_runner_was_killed_is_closed_with_its_last_write(tmp_pa
     assert attempts[0]["wall_s"] == 600.0 and attempts[0]["end"] == "2026-12-15 01:10:00 UTC"
     assert sweep.run_wall_s(attempts + [{"resumed": True, "wall_s": 100.0}]) == 700.0
     assert "rc" not in sweep.load_attempts(folder)[0]  # without a last write (reading only): left as it is
+
+
+def test_the_committed_study_page_is_what_its_committed_runs_give(tmp_path):
+    """Every table row, ordering and summary of benchmarks/results/sample_efficiency.md, recomputed from the TensorBoard
+    logs committed under benchmarks/results/sweep_raw: a hand edit, a stale page, or a change of the report whose page
+    was not rewritten (`--only-report` with the page's own flags) fails here."""
+    results = ROOT / "benchmarks" / "results"
+    p = run_sweep("--grid", "walker-must", "--only-report", "--raw-dir", results / "sweep_raw", "--out-md",
+                  tmp_path / "sample_efficiency.md")
+    assert p.returncode == 0, p.stderr
+
+    def numbers(text):
+        return [line for line in text.splitlines()
+                if line.startswith(("| ", "**In short**", "**PARTIAL", "All ")) or "Paper:" in line]
+
+    committed = numbers((results / "sample_efficiency.md").read_text())
+    assert len(committed) >= 10
+    assert numbers((tmp_path / "sample_efficiency.md").read_text()) == committed
