@@ -190,3 +190,13 @@ def test_doubel_forward_bad_input_is_one_line(flags, expected, run_script, tmp_p
     p = run_script("benchmarks/doubel_forward.py", *flags)
     one_line(p, 2, expected, "doubel_forward.py")
     assert (tmp_path / "EXISTING").read_text() == "committed"
+
+
+@pytest.mark.parametrize("flags, expected", [(["--python", "3"], "--python '3': expected MAJOR.MINOR"),
+                                             (["--out", "EXISTING"], "exists; pass --overwrite")])  # fmt: skip
+def test_install_sizes_bad_input_is_one_line_before_pip_runs(flags, expected, run_script, tmp_path):
+    (tmp_path / "EXISTING").write_text("committed")
+    flags = [tmp_path / f if f == "EXISTING" else f for f in flags]
+    p = run_script("benchmarks/install_sizes.py", *flags)
+    one_line(p, 2, expected, "install_sizes.py")
+    assert (tmp_path / "EXISTING").read_text() == "committed"
