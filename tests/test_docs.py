@@ -276,3 +276,11 @@ def test_readme_smoke_table_is_what_the_smoke_benchmark_measures():
     table = text[text.index("| script | smoke command |"):].split("\n\n")[0].splitlines()[2:]
     assert [re.search(r"`([^`]+)`", row).group(1) for row in table] == [cmd for _, cmd in smoke.SMOKE]
     assert "benchmarks/results/smoke_times.md" in text
+
+
+def test_every_results_page_is_listed_in_the_results_notes():
+    """docs/results-notes.md is the index of benchmarks/results/: a new page that it does not link is lost there."""
+    notes = (ROOT / "docs" / "results-notes.md").read_text()
+    pages = sorted(p.name for p in (ROOT / "benchmarks" / "results").glob("*.md"))
+    assert len(pages) >= 10
+    assert [p for p in pages if f"](../benchmarks/results/{p})" not in notes] == []
