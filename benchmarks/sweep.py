@@ -40,6 +40,7 @@ runner before it starts anything.
 
 import calendar
 import fcntl
+import functools
 import json
 import math
 import os
@@ -49,6 +50,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -1182,6 +1184,30 @@ def check_args(args):
             fail(f"cannot write under {d} ({p} is {'not a folder' if not p.is_dir() else 'not writable'})")
 
 
+def check_action_spaces(grid):
+    """Every variant's script suits every environment of the grid (SAC scripts: continuous actions; DQN scripts:
+    discrete), or one line and exit 2 before any run: otherwise each run of the pair would fail at its start."""
+    import gymnasium as gym
+
+    gym_registry()
+    for env_id in grid.envs:
+        try:
+            with warnings.catch_warnings():  # gymnasium's "v4 is out of date" is no news here
+                warnings.simplefilter("ignore")
+                env = gym.make(env_id)
+            space = env.action_space
+            env.close()
+        except Exception as e:  # noqa: BLE001
+            fail(f"cannot make environment '{env_id}': {type(e).__name__}: {(str(e).splitlines() or [''])[0]}")
+        discrete = isinstance(space, gym.spaces.Discrete)
+        for v in grid.variants:
+            script = VARIANTS[v][0]
+            if script.startswith("dqn") != discrete:
+                fail(f"{v} ({script}) needs a {'discrete' if script.startswith('dqn') else 'continuous (Box)'} "
+                     f"action space; {env_id} has {space}")
+
+
+@functools.cache
 def gym_registry():
     import gymnasium as gym
 
@@ -1199,6 +1225,8 @@ def main():
     check_args(args)
     name, grid, GRID_FLAGS[name] = selected_grid(args)
     GRIDS[name] = grid
+    if not args.only_report:
+        check_action_spaces(grid)
     args.grid = name  # a grid with another budget has its own folders, and the report covers it alone
     jobs = list_jobs(args.grid, grid, args.raw_dir, args.seeds)
     for j in jobs:

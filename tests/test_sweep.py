@@ -54,6 +54,8 @@ def results(tmp_path):
     (["--variants", "SAC", "PPO", "--dry-run"], "unknown variant(s) ['PPO']"),
     (["--envs", "Hopper-v99", "--dry-run"], "unknown environment(s) ['Hopper-v99']"),
     (["--total-timesteps", "-5", "--dry-run"], "--total-timesteps and --seeds must be >= 0"),
+    (["--variants", "DQN", "--envs", "Hopper-v4"], "DQN (dqn.py) needs a discrete action space; Hopper-v4 has Box"),
+    (["--variants", "SAC", "--envs", "CartPole-v1"], "SAC (sac.py) needs a continuous (Box) action space"),
 ])  # fmt: skip
 def test_bad_flags_one_line_exit_2(flags, message, tmp_path):
     (tmp_path / "file").write_text("a file, not a folder")
