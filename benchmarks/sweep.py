@@ -750,14 +750,12 @@ def final_eval(scalars):
     return pts[-1] if pts else None
 
 
-def late_return(scalars, frac=0.2):
-    """Mean of eval/episodic_return over the evaluations in the last `frac` of the run (steps >= (1 - frac) x the last
-    evaluated step): for a 100K-step run evaluated every 10K, the 80K, 90K and 100K evaluations (15 episodes)."""
-    pts = scalars.get("eval/episodic_return", [])
-    if not pts:
-        return None
-    last = pts[-1][0]
-    return float(np.mean([v for s, v in pts if s >= (1 - frac) * last]))
+def late_return(scalars, budget, frac=0.2):
+    """(mean of eval/episodic_return over the evaluations at steps >= (1 - frac) x budget, how many), or None when
+    the run has none there (a run that diverged before): for a 100K-step run evaluated every 10K, the 80K, 90K and
+    100K evaluations."""
+    vals = [v for s, v in scalars.get("eval/episodic_return", []) if s >= (1 - frac) * budget]
+    return (float(np.mean(vals)), len(vals)) if vals else None
 
 
 def curve_band(runs, tag):
@@ -870,17 +868,21 @@ def progress_lines(grid, todo):
 
 def summary_lines(env, labels, finals, verdicts, budget):
     """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
-    groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": []}
-    for claim, v in verdicts:
-        key = "hold" if v == "**holds**" else "are undecided" if v.startswith("undecided") else \
-            "do not hold (the opposite is significant)"
+    groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
+              "cannot be tested yet (fewer than 2 runs on a side)": []}
+    for claim, ci in verdicts:
+        key = list(groups)[3 if ci is None else 0 if ci[1] > 0 else 1 if ci[2] < 0 else 2]
         groups[key].append(claim)
     seeds = ", ".join(f"{lab} {len(finals[lab])}" for lab in labels)
-    out = [f"**In short** ({env}; finished runs per variant: {seeds}). Of the paper's {len(verdicts)} orderings "
-           "tested here, on the final return (Table 2's statistic) and the Bellman error: "
-           + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()) + "."]
-    pct = [f"{lab} {100 * np.mean(finals[lab]) / float(table2_cell(env, lab).split()[0]):.0f}%" for lab in labels
-           if finals[lab] and table2_cell(env, lab) != "-"]
+    out = [f"**In short** ({env}; finished runs per variant: {seeds})."]
+    if verdicts:
+        out[0] += (f" Of the paper's {len(verdicts)} orderings between these variants, on the final return (Table 2's "
+                   "statistic) and the Bellman error: "
+                   + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()
+                               if c or k != list(groups)[3]) + ".")
+    paper_mean = {lab: float(table2_cell(env, lab).split()[0]) for lab in labels if table2_cell(env, lab) != "-"}
+    pct = [f"{lab} {100 * np.mean(finals[lab]) / paper_mean[lab]:.0f}%" for lab in labels
+           if finals[lab] and paper_mean.get(lab, 0) > 0]
     if pct:
         out[0] += (" Mean final return as a share of the paper's Table 2 mean at 500K steps: " + ", ".join(pct)
                    + f" (at {budget:,} steps, {budget / 500_000:.0%} of the paper's budget).")
@@ -969,14 +971,16 @@ def write_report(args, command):
                       "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed | "
                       "paper Table 2, 500K steps, 20 runs |", "|---|---|---|---|---|---|---|"]
             summary_at = len(lines) - 4  # the summary goes under the heading, above the table
-            finals, lates, diverged_notes = {}, {}, []
+            finals, lates, late_counts, diverged_notes = {}, {}, [], []
             for lab in labels:
                 rs = runs.get((env, lab), [])
                 fe = [(r[0]["seed"], final_eval(r[2])) for r in rs]
                 fe = [(s, f) for s, f in fe if f is not None]
                 vals = [f[1] for _, f in fe]
                 finals[lab] = vals
-                lates[lab] = [x for x in (late_return(r[2]) for r in rs) if x is not None]
+                late = [x for x in (late_return(r[2], grid.total_timesteps) for r in rs) if x is not None]
+                lates[lab] = [m for m, _ in late]
+                late_counts += [k for _, k in late]
                 steps = sorted({f[0] for _, f in fe})
                 m, h = mean_ci(vals)
                 iq, lo, hi = iqm_ci(vals) if vals else (float("nan"),) * 3
@@ -998,8 +1002,11 @@ def write_report(args, command):
             if claims:
                 lines += ["Orderings the paper claims, at this budget (95% Welch-t CI of the difference of means; "
                           "holds = CI above 0, does not hold = CI below 0, else undecided). The verdict is on the "
-                          "final return, Table 2's statistic; the one on the last fifth of the run (less noisy: three "
-                          "evaluations instead of one) is a second look, not counted in the summary:", ""]
+                          "final return, Table 2's statistic; the one on the last fifth of the run is a second look, "
+                          "not counted in the summary ("
+                          + (f"less noisy: a median of {np.median(late_counts):.0f} evaluations per run instead of one"
+                             if late_counts and np.median(late_counts) > 1 else
+                             "here one evaluation per run, so mostly the final return again") + "):", ""]
             verdicts = []
             for a, b, what, evidence in claims:
                 if what == "return":
@@ -1007,12 +1014,13 @@ def write_report(args, command):
                     nums = (f"{a} {fmt(*mean_ci(finals[a]))} vs {b} {fmt(*mean_ci(finals[b]))}"
                             + (f", difference {num(ci[0])} [{num(ci[1])}, {num(ci[2])}]" if ci else ""))
                     late = diff_ci(lates[a], lates[b])
-                    nums += (f". Over the last fifth of the run (each run's mean of its evaluations from 80% of the "
-                             f"budget on): {verdict(late).split(' (')[0]}, {a} {fmt(*mean_ci(lates[a]))} vs {b} "
-                             f"{fmt(*mean_ci(lates[b]))}"
+                    nums += (f". Over the last fifth of the run (each run's mean of its evaluations from step "
+                             f"{0.8 * grid.total_timesteps:,.0f} on): {verdict(late).split(' (')[0]}, {a} "
+                             f"{fmt(*mean_ci(lates[a]))} (n={len(lates[a])}) vs {b} {fmt(*mean_ci(lates[b]))} "
+                             f"(n={len(lates[b])})"
                              + (f", difference {num(late[0])} [{num(late[1])}, {num(late[2])}]" if late else ""))
                     lines.append(f"- {a} > {b} (final return): {verdict(ci)}. {nums}. Paper: {evidence}.")
-                    verdicts.append((f"{a} > {b}", verdict(ci)))
+                    verdicts.append((f"{a} > {b}", ci))
                 else:
                     la = [x for x in (late_bellman(r[2]) for r in runs.get((env, a), [])) if x is not None]
                     lb = [x for x in (late_bellman(r[2]) for r in runs.get((env, b), [])) if x is not None]
@@ -1024,7 +1032,7 @@ def write_report(args, command):
                         nums += (f"; ratio {10 ** ci[0]:.3g}x, 95% CI [{10 ** ci[1]:.3g}x, {10 ** ci[2]:.3g}x] "
                                  "(Welch t on log10)")
                     lines.append(f"- {a} Bellman error > {b}'s: {verdict(ci)}. {nums}. Paper: {evidence}.")
-                    verdicts.append((f"{a}'s Bellman error > {b}'s", verdict(ci)))
+                    verdicts.append((f"{a}'s Bellman error > {b}'s", ci))
             if claims:
                 lines.append("")
             lines[summary_at:summary_at] = summary_lines(env, labels, finals, verdicts, grid.total_timesteps)
@@ -1054,6 +1062,8 @@ def write_report(args, command):
                 a.grid(alpha=0.3)
             ax.set_ylabel("deterministic eval return")
             ax.legend(fontsize=8)
+            if seen:
+                ax_runs.legend(fontsize=8)
             fig.tight_layout()
             fig.savefig(fig_curve, dpi=90)
             plt.close(fig)

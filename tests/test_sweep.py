@@ -217,7 +217,7 @@ def fake_run(raw, grid, variant, seed, evals, bellman, total=100_000):
     from torch.utils.tensorboard import SummaryWriter
 
     (job,) = [j for j in sweep.list_jobs(grid, sweep.GRIDS[grid], raw) if j["variant"] == variant
-              and j["seed"] == seed]
+              and j["seed"] == seed]  # a variant with its override, e.g. "DouBel (H3) --lam 0.01"
     folder = Path(job["folder"])
     writer = SummaryWriter(str(folder / "runs" / f"run{seed}"))
     for k, v in enumerate(evals):
@@ -241,6 +241,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             be = [10.0 ** (3 + seed % 2)] * 4 if variant == "SAC (T10)" else [1.0 + 0.1 * seed] * 4
             fake_run(raw, "walker-must", variant, seed, [50.0, final / 3, final / 2, 0.9 * final, final], be)
     fake_run(raw, "walker-must", "DouBel (NB)", 1, [50.0, 70.0], [1.0], total=40_000)  # started, not finished
+    fake_run(raw, "lam-sweep", "DouBel (H3) --lam 0.01", 1, [50.0, 900.0], [1.0])
     (job,) = [j for j in sweep.list_jobs("walker-must", sweep.GRIDS["walker-must"], raw)
               if j["variant"] == "DouBel (NB)" and j["seed"] == 1]
     (Path(job["folder"]) / "result.json").unlink()
@@ -273,13 +274,23 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 3
     half = stats.t.ppf(0.975, (va + vb) ** 2 / (va**2 / 2 + vb**2 / 2)) * math.sqrt(va + vb)
     d = a.mean() - b.mean()
-    assert (f"last fifth of the run (each run's mean of its evaluations from 80% of the budget on): undecided, DouBel "
-            f"{a.mean():.0f} ± {stats.t.ppf(0.975, 2) * a.std(ddof=1) / math.sqrt(3):.0f} vs SAC {b.mean():.0f}"
+    assert (f"last fifth of the run (each run's mean of its evaluations from step 80,000 on): undecided, DouBel "
+            f"{a.mean():.0f} ± {stats.t.ppf(0.975, 2) * a.std(ddof=1) / math.sqrt(3):.0f} (n=3) vs SAC {b.mean():.0f}"
             ) in claims["- DouBel > SAC (final return)"]
     assert f"difference {d:.0f} [{d - half:.0f}, {d + half:.0f}]. Paper:" in claims["- DouBel > SAC (final return)"]
-    assert ("6 orderings tested here, on the final return (Table 2's statistic) and the Bellman error: 3 hold "
-            "(DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > DouBel's); 0 do not hold") in text
-    assert f"SAC {100 * 2000 / 2608:.0f}%, SAC (T10) {100 * 850 / 3 / 381:.0f}%" in text
+    assert "a median of 2 evaluations per run instead of one" in text
+    assert ("**In short** (Walker2d-v4; finished runs per variant: SAC 3, SAC (T10) 3, DouBel 3, DouBel (NB) 0, SAC + "
+            "BC (T10) 0). Of the paper's 6 orderings between these variants, on the final return (Table 2's statistic)"
+            " and the Bellman error: 3 hold (DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > "
+            "DouBel's); 0 do not hold (the opposite is significant); 1 are undecided (DouBel > SAC); 2 cannot be "
+            "tested yet (fewer than 2 runs on a side) (DouBel (NB) > SAC, DouBel > SAC + BC (T10)). Mean final return "
+            f"as a share of the paper's Table 2 mean at 500K steps: SAC {100 * 2000 / 2608:.0f}%, SAC (T10) "
+            f"{100 * 850 / 3 / 381:.0f}%, DouBel {100 * 6400 / 3 / 3684:.0f}% (at 100,000 steps, 20% of") in text
+    # the summary sits under its environment's heading, above the table
+    assert re.search(r"### Walker2d-v4: final deterministic evaluation return\n\n\*\*In short\*\* \(Walker2d-v4;", text)
+    # a grid whose variants the paper orders nowhere (the lam sweep) gets no "0 orderings" sentence
+    assert "**In short** (Walker2d-v4; finished runs per variant: DouBel (H3) --lam 0.01 1, " in text
+    assert "Of the paper's 0" not in text
     for png in ("se_walker-must_Walker2d-v4_returns.png", "se_walker-must_Walker2d-v4_bellman.png"):
         assert (tmp_path / png).stat().st_size > 5000
 
