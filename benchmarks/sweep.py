@@ -217,6 +217,7 @@ def selected_grid(args):
     return name, grid, " ".join(flags)
 
 
+SCRIPTS_EVAL_EVERY = 10_000  # every training script's --eval-every default
 GRID_FLAGS = {}  # folder name of a grid -> the --grid ... flags that rebuild it (the report's commands)
 
 
@@ -1235,6 +1236,11 @@ def main():
     check_args(args)
     name, grid, GRID_FLAGS[name] = selected_grid(args)
     GRIDS[name] = grid
+    flags = list(grid.common_flags)
+    every = int(flags[flags.index("--eval-every") + 1]) if "--eval-every" in flags else SCRIPTS_EVAL_EVERY
+    if not args.only_report and grid.total_timesteps < every:  # a smoke test of the runner may want that
+        print(f"sweep.py: warning: --total-timesteps {grid.total_timesteps:,} is below the scripts' evaluation "
+              f"interval ({every:,} steps): no run will have an evaluation for the report", file=sys.stderr)
     if not args.only_report:
         check_action_spaces(grid)
     args.grid = name  # a grid with another budget has its own folders, and the report covers it alone

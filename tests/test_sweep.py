@@ -96,6 +96,8 @@ def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_stud
     assert all(f"{tmp_path}/raw/custom-20000steps/" in j for j in jobs)
     p = run_sweep("--grid", "walker-must", "--total-timesteps", "3000", "--dry-run", "--raw-dir", tmp_path / "raw")
     assert p.stdout.startswith("# grid walker-must-3000steps: 25 jobs"), p.stdout  # never the 100K runs' folders
+    assert p.stderr.strip() == ("sweep.py: warning: --total-timesteps 3,000 is below the scripts' evaluation interval "
+                                "(10,000 steps): no run will have an evaluation for the report"), p.stderr
     p = run_sweep("--grid", "lam-sweep", "--variants", "SAC", "--envs", "Hopper-v4", "--total-timesteps", "2000",
                   "--dry-run", "--raw-dir", tmp_path / "raw")  # the named grid's --lam overrides are not SAC's
     assert p.stdout.startswith("# grid custom-2000steps: 3 jobs") and "--lam" not in p.stdout, p.stdout
