@@ -45,6 +45,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -217,6 +218,7 @@ def selected_grid(args):
     return name, grid, " ".join(flags)
 
 
+REPORT_COMMAND = "SWEEP_REPORT_COMMAND"  # the runner's command, for the header of a report its child writes
 SCRIPTS_EVAL_EVERY = 10_000  # every training script's --eval-every default
 GRID_FLAGS = {}  # folder name of a grid -> the --grid ... flags that rebuild it (the report's commands)
 
@@ -900,7 +902,7 @@ def dir_flags(args):
     return (" " + " ".join(flags)) if flags else ""
 
 
-def write_report(args, command):
+def write_report(args, command, rewritten):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -922,7 +924,7 @@ def write_report(args, command):
         "so they are not expected to match; the orderings are what is compared.**",
         "",
         (f"- runs made by `python benchmarks/sweep.py --grid <grid>{dirs}` (resumable; each run's exact command is "
-         f"in its `result.json`); this page rewritten by `{command}`" if args.only_report
+         f"in its `result.json`); this page rewritten by `{command}`" if rewritten
          else f"- command: `{command}`"),
         f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, HEAD `{provenance()['commit']}`",
         "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
@@ -1249,7 +1251,7 @@ def main():
         other = stale_job(j)
         if other:
             fail(f"{j['folder']} holds a run of another command ({other}); pass another --raw-dir")
-    command = "python benchmarks/sweep.py " + " ".join(sys.argv[1:])
+    command = os.environ.get(REPORT_COMMAND) or "python benchmarks/sweep.py " + " ".join(sys.argv[1:])
     if args.dry_run:
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `--dry-run | head` ends quietly
         n_done = sum(job_done(j) for j in jobs)
@@ -1259,14 +1261,25 @@ def main():
                   f"{ROOT / j['script']} {' '.join(j['argv'])}")
         return 0
     if args.only_report:
-        write_report(args, command)
+        write_report(args, command, rewritten=REPORT_COMMAND not in os.environ)
         return 0
+
     def on_done(job):
-        """After each finished run: the report (a bug in it must not stop the study), then the commit."""
+        """After each finished run: the report (a bug in it must not stop the study), then the commit. The report is
+        written by the sweep.py on disk now, in a child, not by the one this runner loaded hours ago: an edit of the
+        report during a long sweep must not have the runner commit a page in the old format."""
         if not args.no_report:
+            flags = [*shlex.split(GRID_FLAGS[args.grid]), "--only-report", "--raw-dir", args.raw_dir, "--out-md",
+                     args.out_md]
             try:
-                write_report(args, command)
-            except Exception as e:  # noqa: BLE001
+                p = subprocess.run([sys.executable, __file__, *flags], capture_output=True, text=True,
+                                   env=dict(os.environ, **{REPORT_COMMAND: command}), timeout=1800)
+                if p.returncode != 0:
+                    last = (p.stderr.strip().splitlines() or [f"exit code {p.returncode}"])[-1]
+                    print(f"sweep.py: the report failed ({last}); the runs go on", flush=True)
+                else:
+                    print(p.stdout.strip().splitlines()[-1], flush=True)
+            except (OSError, subprocess.TimeoutExpired) as e:
                 print(f"sweep.py: the report failed ({type(e).__name__}: {e}); the runs go on", flush=True)
         if args.commit:
             try:

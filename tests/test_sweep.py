@@ -191,6 +191,10 @@ def test_killed_mid_grid_resumes_without_redoing_a_finished_run(tmp_path):
     assert result["command"] == " ".join(result["attempts"][1]["cmd"])  # the command that finished the run
     for key in ("commit", "machine", "wall_s", "start", "end", "script_blob"):
         assert result[key], key
+    # the report, written after each run by a child (the sweep.py on disk), names the runner's command and both runs
+    report = (tmp_path / "report.md").read_text()
+    assert f"- command: `python benchmarks/sweep.py --grid tiny --raw-dir {tmp_path / 'raw'} " in report
+    assert "| DQN | 1 (1) |" in report and "| DQN + DouBel | 1 (1) |" in report
 
     p = run_sweep(*tiny_args(tmp_path, "--seeds", "1", "--no-report"))  # everything done: nothing is redone
     assert p.returncode == 0 and "0 runs finished now" in p.stdout and "starts" not in p.stdout, p.stdout
