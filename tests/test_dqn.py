@@ -339,13 +339,15 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_doubel.py"])
 def test_log_every_does_not_change_training(run_script, tmp_path, script):
     """Logging reads the update's own batch and draws from no generator (epsilon-greedy uses Python's random, the
-    batches torch's): --log-every 25 and --log-every 150 train the same network, bit for bit."""
+    batches torch's), nor do evaluation and checkpoints: --log-every 25 with neither, and --log-every 150 with an
+    evaluation and a checkpoint mid-run, train the same network, bit for bit."""
     models = []
-    for log_every, points in ((25, 7), (150, 2)):  # logs at 150, 175, ..., 300 or at 150, 300
+    for log_every, points, every in ((25, 7, 0), (150, 2, 200)):  # logs at 150, 175, ..., 300 or at 150, 300
         cwd = tmp_path / str(log_every)
         cwd.mkdir()
         result = run_script(script, *FAST, "--env-id", "CartPole-v1", "--total-timesteps", 300, "--learning-starts",
-                            150, "--batch-size", 32, "--eval-every", 0, "--log-every", log_every, cwd=cwd)
+                            150, "--batch-size", 32, "--eval-every", every, "--checkpoint-every", every, "--log-every",
+                            log_every, cwd=cwd)
         assert result.returncode == 0, result.stderr
         assert len(read_scalars(only_run_dir(cwd))["losses/bellman_error"]) == points
         models.append(saved_model(cwd))

@@ -209,14 +209,15 @@ def test_same_seed_same_logs(run_script, tmp_path):
 
 @pytest.mark.parametrize("script", ["sac.py", "sac_doubel.py", "sac_doubel_nb.py"])
 def test_log_every_does_not_change_training(run_script, tmp_path, script):
-    """Logging reads the update's own a' and never draws from the training generator: --log-every 50 and
-    --log-every 250 train the same networks, bit for bit."""
+    """Logging reads the update's own a', evaluation and checkpoints draw from no training generator: --log-every 50
+    with no evaluation or checkpoint, and --log-every 250 with an evaluation and a checkpoint mid-run, train the same
+    networks, bit for bit."""
     models = []
-    for log_every, points in ((50, 6), (250, 2)):  # logs at 250, 300, ..., 500 or at 250, 500
+    for log_every, points, every in ((50, 6, 0), (250, 2, 300)):  # logs at 250, 300, ..., 500 or at 250, 500
         cwd = tmp_path / str(log_every)
         cwd.mkdir()
-        result = run_script(script, *FAST, "--total-timesteps", 500, "--learning-starts", 250, "--eval-every", 0,
-                            "--log-every", log_every, cwd=cwd)
+        result = run_script(script, *FAST, "--total-timesteps", 500, "--learning-starts", 250, "--eval-every", every,
+                            "--checkpoint-every", every, "--log-every", log_every, cwd=cwd)
         assert result.returncode == 0, result.stderr
         assert len(read_scalars(only_run_dir(cwd))["losses/bellman_error"]) == points
         models.append(saved_model(cwd))
