@@ -68,9 +68,11 @@ def resolve(python, *pip_args):
             p = subprocess.run(cmd, env=pip_env(), capture_output=True, text=True, timeout=1800)
         except subprocess.TimeoutExpired:
             return None, "pip took more than 30 minutes"
-        if p.returncode != 0:
+        if p.returncode != 0:  # the requirement pip could not satisfy, and why (a Requires-Python it skipped)
             lines = [line for line in p.stderr.splitlines() if line.startswith("ERROR")] or p.stderr.splitlines()
-            return None, (lines[0] if lines else f"pip exited with {p.returncode}")
+            main = next((line for line in lines if "Could not find a version" in line), lines[0] if lines else "")
+            why = [line.removeprefix("ERROR: ") for line in lines if "Requires-Python" in line and line != main]
+            return None, (main + (f" ({why[0]})" if why else "")) or f"pip exited with {p.returncode}"
         return json.loads(report.read_text()), None
 
 
