@@ -66,6 +66,11 @@ from common import fail, provenance, read_scalars  # noqa: E402
 # Variants and grids
 # ---------------------------------------------------------------------------------------------------------------
 
+# What a variant's script does by default that its label names (the report's variants table).
+VARIANT_NOTES = {"SAC": "Polyak-averaged target, the script's default",
+                 "DouBel": "its defaults: --target-every 10 --lam 0.1",
+                 "DouBel (NB)": "its defaults: --target-every 10 --lam 0.1",
+                 "SAC + BC (T10)": "its default: --target-every 10"}
 # label -> (script, flags). Every script's defaults are the paper's Table 3 settings; only the budget changes.
 VARIANTS = {
     "SAC": ("sac.py", ()),
@@ -869,6 +874,25 @@ def progress_lines(grid, todo):
     return out
 
 
+def bellman_table(labels, runs_per_label):
+    """Every variant's squared Bellman error: the median over the second half of each run and its largest value."""
+    out = ["`losses/bellman_error` (the squared soft Bellman residual of the online critics on the training batch, "
+           "every `--log-every` steps), every variant:", "",
+           "| variant | runs | second half: geometric mean over runs of each run's median | per seed (median) | "
+           "per seed (largest logged value) |", "|---|---|---|---|---|"]
+    for lab, rs in zip(labels, runs_per_label):
+        per = [(r[0]["seed"], late_bellman(r[2]), max((v for _, v in r[2].get("losses/bellman_error", [])),
+                                                       default=None)) for r in rs]
+        per = [t for t in per if t[1] is not None]
+        if not per:
+            continue
+        logs = [t[1] for t in per]
+        out.append(f"| {lab} | {len(per)} | {10 ** np.mean(logs):.3g} | "
+                   + ", ".join(f"{seed}: {10 ** m:.3g}" for seed, m, _ in sorted(per)) + " | "
+                   + ", ".join(f"{seed}: {peak:.3g}" for seed, _, peak in sorted(per)) + " |")
+    return out + [""] if len(out) > 4 else []
+
+
 def summary_lines(env, labels, finals, verdicts, budget):
     """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
     groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
@@ -919,7 +943,8 @@ def write_report(args, command, rewritten):
         "Written by `benchmarks/sweep.py` from the TensorBoard logs of the runs under "
         f"`{args.raw_dir}` (regenerated after every finished run). Every run uses its script's defaults (the "
         "paper's Table 3 settings: 2x256 critics and actor, Adam 3e-4, batch 256, 10K random steps, one gradient "
-        "step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps) except the budget.",
+        "step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps) and its variant's "
+        "flags (the table under each grid's heading); only the budget differs from the paper.",
         "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
         "so they are not expected to match; the orderings are what is compared.**",
         "",
@@ -962,17 +987,24 @@ def write_report(args, command, rewritten):
         lines += [f"- runs made at commit(s): {', '.join(f'`{c}`' for c in commits)}",
                   f"- machine(s): {'; '.join(machines)}; one torch thread per run",
                   f"- wall time per run: median {np.median(walls) / 60:.1f} min (min {min(walls) / 60:.1f}, max "
-                  f"{max(walls) / 60:.1f}), shared machine",
+                  f"{max(walls) / 60:.1f}), shared machine; an attempt whose partial run was deleted (restarted "
+                  "from scratch) is not counted",
                   f"- each run: `python <script> --env-id <env> --seed <K> --total-timesteps {grid.total_timesteps} "
-                  "--threads 1 <variant flags>` in its job folder (exact commands in each `result.json`)", ""]
+                  "--threads 1 <variant flags>` in its job folder (exact commands in each `result.json`)", "",
+                  "| variant | script and flags |", "|---|---|",
+                  *(f"| {v} | `{VARIANTS[v][0]}{''.join(' ' + f for f in VARIANTS[v][1])}`"
+                    + (f" ({VARIANT_NOTES[v]})" if v in VARIANT_NOTES else "") + " |" for v in grid.variants), ""]
         for env in grid.envs:
             labels = [lab for lab in dict.fromkeys(j["variant"] for j in jobs if j["env"] == env)]
             lines += [f"### {env}: final deterministic evaluation return", "",
                       "`eval/episodic_return` at the last evaluation of each run (the mean over the script's "
                       "evaluation episodes of the deterministic policy); mean ± 95% CI (Student t over seeds) and "
-                      "interquartile mean [95% percentile-bootstrap CI] by rliable.", "",
+                      "interquartile mean [95% percentile-bootstrap CI] by rliable (below 5 runs the IQM of n values "
+                      "is their mean or median and a bootstrap CI is only the seeds' range, so none is shown). With "
+                      "the scripts' defaults an evaluation is 5 episodes every 10K steps, and learning starts at 10K.",
+                      "",
                       "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed | "
-                      "paper Table 2, 500K steps, 20 runs |", "|---|---|---|---|---|---|---|"]
+                      "paper Table 2, 500K steps, mean ± 95% CI, 20 runs |", "|---|---|---|---|---|---|---|"]
             summary_at = len(lines) - 4  # the summary goes under the heading, above the table
             finals, lates, late_counts, diverged_notes = {}, {}, [], []
             for lab in labels:
@@ -987,7 +1019,8 @@ def write_report(args, command, rewritten):
                 steps = sorted({f[0] for _, f in fe})
                 m, h = mean_ci(vals)
                 iq, lo, hi = iqm_ci(vals) if vals else (float("nan"),) * 3
-                iq_s = f"{num(iq)} [{num(lo)}, {num(hi)}]" if np.isfinite(lo) else (num(iq) if vals else "-")
+                iq_s = (f"{num(iq)} [{num(lo)}, {num(hi)}]" if np.isfinite(lo) and len(vals) >= 5
+                        else f"{num(iq)} (n<5: no CI)" if vals else "-")
                 div = {r[0]["seed"]: r[1].get("diverged_line", "diverged") for r in rs if r[1].get("diverged")}
                 diverged_notes += [f"{lab} seed {s}: {line.strip()}" for s, line in sorted(div.items())]
                 per = ", ".join(f"{s}: {num(f[1])}{'†' if s in div else ''}" for s, f in sorted(fe, key=lambda t: t[0]))
@@ -1007,7 +1040,8 @@ def write_report(args, command, rewritten):
                           "holds = CI above 0, does not hold = CI below 0, else undecided). The verdict is on the "
                           "final return, Table 2's statistic; the one on the last fifth of the run is a second look, "
                           "not counted in the summary ("
-                          + (f"less noisy: a median of {np.median(late_counts):.0f} evaluations per run instead of one"
+                          + (f"less noisy: each run's mean over its evaluations from 80% of the budget on, "
+                              f"{np.median(late_counts):.0f} per run (median), instead of its last one"
                              if late_counts and np.median(late_counts) > 1 else
                              "here one evaluation per run, so mostly the final return again") + "):", ""]
             verdicts = []
@@ -1034,10 +1068,14 @@ def write_report(args, command, rewritten):
                     if ci:
                         nums += (f"; ratio {10 ** ci[0]:.3g}x, 95% CI [{10 ** ci[1]:.3g}x, {10 ** ci[2]:.3g}x] "
                                  "(Welch t on log10)")
-                    lines.append(f"- {a} Bellman error > {b}'s: {verdict(ci)}. {nums}. Paper: {evidence}.")
+                    lines.append(f"- {a} Bellman error > {b}'s: {verdict(ci)}. {nums}. Paper: {evidence}."
+                                 + (f" ({b}'s loss holds lam times this very residual, so part of the gap is by "
+                                    "construction; the Bellman table below has plain SAC beside it.)"
+                                    if b.startswith("DouBel") else ""))
                     verdicts.append((f"{a}'s Bellman error > {b}'s", ci))
             if claims:
                 lines.append("")
+            lines += bellman_table(labels, [runs.get((env, lab), []) for lab in labels])
             lines[summary_at:summary_at] = summary_lines(env, labels, finals, verdicts, grid.total_timesteps)
             # figures
             env_tag = slug(env)
@@ -1074,7 +1112,7 @@ def write_report(args, command, rewritten):
                       f"`{fig_curve.name}`: `eval/episodic_return` against environment steps, mean and 95% t band "
                       "over the seeds (steps every run logged), the axis limited to the runs' own values; right, "
                       "every run.", ""]
-            be_labels = [lab for lab in labels if lab.startswith(("SAC (T10)", "DouBel")) and "NB" not in lab]
+            be_labels = list(labels)  # Fig. 4 has SAC (T10) and DouBel; the others for scale
             if any(runs.get((env, lab)) for lab in be_labels):
                 fig_be = out.parent / f"{stem}_{g}_{env_tag}_bellman.png"
                 fig, ax = plt.subplots(figsize=(7, 4.2))

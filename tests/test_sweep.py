@@ -235,7 +235,7 @@ def fake_run(raw, grid, variant, seed, evals, bellman, total=100_000):
 
 
 def report_row(text, variant):
-    (row,) = [line for line in text.splitlines() if line.startswith(f"| {variant} |")]
+    (row,) = [line for line in text.splitlines() if line.startswith(f"| {variant} |") and line.count("|") == 8]
     return [c.strip() for c in row.strip("|").split("|")]
 
 
@@ -266,7 +266,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
         half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
         assert row[1] == "3 (1,2,3)" and row[2] == "100,000"
         assert row[3] == f"{x.mean():.0f} ± {half:.0f}"
-        assert row[4].split(" [")[0] == f"{stats.trim_mean(x, 0.25):.0f}"  # IQM of 3 values: the median here
+        assert row[4] == f"{stats.trim_mean(x, 0.25):.0f} (n<5: no CI)"  # IQM of 3 values: the median here
         assert row[5] == ", ".join(f"{s}: {v:.0f}" for s, v in enumerate(values, 1))
     assert report_row(text, "SAC")[6] == "2608 ± 449" and report_row(text, "DouBel")[6] == "3684 ± 160"
     assert report_row(text, "SAC (T10)")[6] == "381 ± 191" and report_row(text, "SAC + BC (T10)")[1] == "0 ()"
@@ -284,7 +284,11 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             f"{a.mean():.0f} ± {stats.t.ppf(0.975, 2) * a.std(ddof=1) / math.sqrt(3):.0f} (n=3) vs SAC {b.mean():.0f}"
             ) in claims["- DouBel > SAC (final return)"]
     assert f"difference {d:.0f} [{d - half:.0f}, {d + half:.0f}]. Paper:" in claims["- DouBel > SAC (final return)"]
-    assert "a median of 2 evaluations per run instead of one" in text
+    assert "each run's mean over its evaluations from 80% of the budget on, 2 per run (median), instead of" in text
+    # every variant's Bellman error (seed k of SAC (T10) logs 10^(3 + k % 2)); each variant's script and flags
+    per_seed = "1: 1e+04, 2: 1e+03, 3: 1e+04"
+    assert f"| SAC (T10) | 3 | {10 ** (11 / 3):.3g} | {per_seed} | {per_seed} |" in text
+    assert "| SAC (T10) | `sac.py --target-every 10` |" in text
     assert ("**In short** (Walker2d-v4; finished runs per variant: SAC 3, SAC (T10) 3, DouBel 3, DouBel (NB) 0, SAC + "
             "BC (T10) 0). Of the paper's 6 orderings between these variants, on the final return (Table 2's statistic)"
             " and the Bellman error: 3 hold (DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > "
