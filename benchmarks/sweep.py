@@ -105,7 +105,11 @@ TABLE2_COLUMNS = ("DouBel", "DouBel (NB)", "SAC", "SAC (T10)", "DouBel (H3)", "D
 LAMS = ("0.01", "0.05", "0.1", "0.2", "0.5")
 
 GRIDS = {
-    "walker-must": Grid(SAC5, ("Walker2d-v4",), (1, 2, 3, 4, 5), 100_000),
+    "walker-must": Grid(SAC5, ("Walker2d-v4",), (1, 2, 3, 4, 5), 100_000,
+                        note="Three runs were resumed under a newer version of their script (SAC (T10), DouBel (NB) "
+                             "and SAC + BC (T10), seed 2: ✱ in the last table); those versions differ in flag parsing "
+                             "and help text only (`git diff 363074c 9de220f -- sac.py`, `git diff 9de220f a8395e0 -- "
+                             "sac_doubel_nb.py sac_bc.py`), not in what a run computes"),
     "hopper-should": Grid(("SAC", "SAC (T10)", "DouBel"), ("Hopper-v4",), (1, 2, 3, 4, 5), 100_000),
     # App. A.3: "The experimental setting is that of Sec. 6.2, using a three hidden layer critic."
     "lam-sweep": Grid(("DouBel (H3)",), ("Walker2d-v4",), (1, 2, 3), 100_000,
@@ -893,6 +897,28 @@ def bellman_table(labels, runs_per_label):
     return out + [""] if len(out) > 4 else []
 
 
+def provenance_lines(runs):
+    """Every finished run: its attempts, whether it resumed from a checkpoint, the script versions it ran under."""
+    out = ["<details><summary>Every finished run: attempts, script versions, wall time</summary>", "",
+           "A stopped run resumes from its checkpoint, exactly (resumed), or starts afresh when it had none; a "
+           "script version (git blob) other than the first attempt's is marked ✱, and `git diff` of the last "
+           "commits in brackets shows what changed in the script between them.", "",
+           "| variant | env | seed | final return | attempts (resumed) | script versions (last commit) | wall min |",
+           "|---|---|---|---|---|---|---|"]
+    for (env, lab), rs in runs.items():
+        for job, result, scalars in sorted(rs, key=lambda r: r[0]["seed"]):
+            attempts = result.get("attempts", [])
+            blobs = list(dict.fromkeys(a.get("script_blob", "?")[:7] for a in attempts))
+            commits = list(dict.fromkeys(a.get("script_last_commit", "?") for a in attempts))
+            fe = final_eval(scalars)
+            wall = run_wall_s(attempts) if attempts else result.get("wall_s", 0.0)
+            out.append(f"| {lab} | {env} | {job['seed']} | {num(fe[1]) if fe else '-'} | {len(attempts) or 1} "
+                       f"({sum(bool(a.get('resumed')) for a in attempts)}) | "
+                       + (", ".join(f"`{b}`" + (" ✱" if i else "") for i, b in enumerate(blobs)) or "-")
+                       + f" ({', '.join(commits) or '-'}) | {wall / 60:.1f} |")
+    return out + ["", "</details>", ""]
+
+
 def summary_lines(env, labels, finals, verdicts, budget):
     """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
     groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
@@ -1136,6 +1162,7 @@ def write_report(args, command, rewritten):
                 lines += [f"![Bellman error]({fig_be.name})", "",
                           f"`{fig_be.name}`: `losses/bellman_error` of every run of "
                           f"{', '.join(be_labels)}, as logged (every `--log-every` steps).", ""]
+        lines += provenance_lines(runs)
         todo = [j for j in jobs if not job_done(j)]
         lines += progress_lines(grid, todo)
         if todo:

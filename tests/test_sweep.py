@@ -235,7 +235,8 @@ def fake_run(raw, grid, variant, seed, evals, bellman, total=100_000):
 
 
 def report_row(text, variant):
-    (row,) = [line for line in text.splitlines() if line.startswith(f"| {variant} |") and line.count("|") == 8]
+    (row,) = [line for line in text.splitlines()  # the returns table: "| variant | n (seeds) | ..."
+              if line.startswith(f"| {variant} |") and re.match(r"\| [^|]+ \| \d+ \([\d,]*\) \|", line)]
     return [c.strip() for c in row.strip("|").split("|")]
 
 
@@ -289,6 +290,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     per_seed = "1: 1e+04, 2: 1e+03, 3: 1e+04"
     assert f"| SAC (T10) | 3 | {10 ** (11 / 3):.3g} | {per_seed} | {per_seed} |" in text
     assert "| SAC (T10) | `sac.py --target-every 10` |" in text
+    assert "| DouBel | Walker2d-v4 | 2 | 2600 | 1 (0) | - (-) | 1.0 |" in text  # provenance: a run without attempts
     assert ("**In short** (Walker2d-v4; finished runs per variant: SAC 3, SAC (T10) 3, DouBel 3, DouBel (NB) 0, SAC + "
             "BC (T10) 0). Of the paper's 6 orderings between these variants, on the final return (Table 2's statistic)"
             " and the Bellman error: 3 hold (DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > "
