@@ -70,7 +70,7 @@ from common import fail, provenance, read_scalars  # noqa: E402
 VARIANT_NOTES = {"SAC": "Polyak-averaged target, the script's default",
                  "DouBel": "its defaults: --target-every 10 --lam 0.1",
                  "DouBel (NB)": "its defaults: --target-every 10 --lam 0.1",
-                 "SAC + BC (T10)": "its default: --target-every 10"}
+                 "SAC + BC (T10)": "its defaults: --target-every 10 --lam 0.1"}
 # label -> (script, flags). Every script's defaults are the paper's Table 3 settings; only the budget changes.
 VARIANTS = {
     "SAC": ("sac.py", ()),
@@ -106,10 +106,10 @@ LAMS = ("0.01", "0.05", "0.1", "0.2", "0.5")
 
 GRIDS = {
     "walker-must": Grid(SAC5, ("Walker2d-v4",), (1, 2, 3, 4, 5), 100_000,
-                        note="Three runs were resumed under a newer version of their script (SAC (T10), DouBel (NB) "
-                             "and SAC + BC (T10), seed 2: ✱ in the last table); those versions differ in flag parsing "
-                             "and help text only (`git diff 363074c 9de220f -- sac.py`, `git diff 9de220f a8395e0 -- "
-                             "sac_doubel_nb.py sac_bc.py`), not in what a run computes"),
+                        note="The runs resumed under a newer version of their script up to commit 7321454 (SAC "
+                             "(T10), DouBel (NB) and SAC + BC (T10), seed 2: ✱ in the last table) crossed versions "
+                             "that differ in flag parsing and help text only, not in what a run computes (`git diff "
+                             "363074c 9de220f -- sac.py`, `git diff 9de220f a8395e0 -- sac_doubel_nb.py sac_bc.py`)"),
     "hopper-should": Grid(("SAC", "SAC (T10)", "DouBel"), ("Hopper-v4",), (1, 2, 3, 4, 5), 100_000),
     # App. A.3: "The experimental setting is that of Sec. 6.2, using a three hidden layer critic."
     "lam-sweep": Grid(("DouBel (H3)",), ("Walker2d-v4",), (1, 2, 3), 100_000,
@@ -899,24 +899,32 @@ def bellman_table(labels, runs_per_label):
 
 def provenance_lines(runs):
     """Every finished run: its attempts, whether it resumed from a checkpoint, the script versions it ran under."""
+    crossed = []
     out = ["<details><summary>Every finished run: attempts, script versions, wall time</summary>", "",
-           "A stopped run resumes from its checkpoint, exactly (resumed), or starts afresh when it had none; a "
-           "script version (git blob) other than the first attempt's is marked ✱, and `git diff` of the last "
+           "A stopped run resumes from its checkpoint, exactly (resumed), or starts afresh when it had none (the "
+           "partial run is deleted). The script versions (git blobs) are those of the attempts the run's steps come "
+           "from; a second one is marked ✱ (the run was resumed under a newer script), and `git diff` of the last "
            "commits in brackets shows what changed in the script between them.", "",
            "| variant | env | seed | final return | attempts (resumed) | script versions (last commit) | wall min |",
            "|---|---|---|---|---|---|---|"]
     for (env, lab), rs in runs.items():
         for job, result, scalars in sorted(rs, key=lambda r: r[0]["seed"]):
             attempts = result.get("attempts", [])
-            blobs = list(dict.fromkeys(a.get("script_blob", "?")[:7] for a in attempts))
-            commits = list(dict.fromkeys(a.get("script_last_commit", "?") for a in attempts))
+            start = max((i for i, a in enumerate(attempts) if not a.get("resumed")), default=0)  # as run_wall_s
+            made = attempts[start:]  # the attempts whose steps the run holds (earlier ones were deleted)
+            blobs = list(dict.fromkeys(a.get("script_blob", "?")[:7] for a in made))
+            commits = list(dict.fromkeys(a.get("script_last_commit", "?") for a in made))
+            if len(blobs) > 1:
+                crossed.append(f"{lab} {env} seed {job['seed']}")
             fe = final_eval(scalars)
             wall = run_wall_s(attempts) if attempts else result.get("wall_s", 0.0)
             out.append(f"| {lab} | {env} | {job['seed']} | {num(fe[1]) if fe else '-'} | {len(attempts) or 1} "
                        f"({sum(bool(a.get('resumed')) for a in attempts)}) | "
                        + (", ".join(f"`{b}`" + (" ✱" if i else "") for i, b in enumerate(blobs)) or "-")
                        + f" ({', '.join(commits) or '-'}) | {wall / 60:.1f} |")
-    return out + ["", "</details>", ""]
+    out += ["", (f"Resumed under a newer script version: {', '.join(crossed)}." if crossed else
+                 "No run was resumed under another script version."), "", "</details>", ""]
+    return out
 
 
 def summary_lines(env, labels, finals, verdicts, budget):
@@ -1026,8 +1034,9 @@ def write_report(args, command, rewritten):
                       "`eval/episodic_return` at the last evaluation of each run (the mean over the script's "
                       "evaluation episodes of the deterministic policy); mean ± 95% CI (Student t over seeds) and "
                       "interquartile mean [95% percentile-bootstrap CI] by rliable (below 5 runs the IQM of n values "
-                      "is their mean or median and a bootstrap CI is only the seeds' range, so none is shown). With "
-                      "the scripts' defaults an evaluation is 5 episodes every 10K steps, and learning starts at 10K.",
+                      "is their mean or median and a bootstrap CI is close to the seeds' range, so none is shown). "
+                      "With the SAC scripts' defaults an evaluation is 5 episodes every 10K steps, and learning "
+                      "starts at 10K.",
                       "",
                       "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed | "
                       "paper Table 2, 500K steps, mean ± 95% CI, 20 runs |", "|---|---|---|---|---|---|---|"]
@@ -1045,8 +1054,8 @@ def write_report(args, command, rewritten):
                 steps = sorted({f[0] for _, f in fe})
                 m, h = mean_ci(vals)
                 iq, lo, hi = iqm_ci(vals) if vals else (float("nan"),) * 3
-                iq_s = (f"{num(iq)} [{num(lo)}, {num(hi)}]" if np.isfinite(lo) and len(vals) >= 5
-                        else f"{num(iq)} (n<5: no CI)" if vals else "-")
+                iq_s = ("-" if not vals else f"{num(iq)} (n<5: no CI)" if len(vals) < 5
+                        else f"{num(iq)} [{num(lo)}, {num(hi)}]" if np.isfinite(lo) else num(iq))
                 div = {r[0]["seed"]: r[1].get("diverged_line", "diverged") for r in rs if r[1].get("diverged")}
                 diverged_notes += [f"{lab} seed {s}: {line.strip()}" for s, line in sorted(div.items())]
                 per = ", ".join(f"{s}: {num(f[1])}{'†' if s in div else ''}" for s, f in sorted(fe, key=lambda t: t[0]))
@@ -1096,8 +1105,8 @@ def write_report(args, command, rewritten):
                                  "(Welch t on log10)")
                     lines.append(f"- {a} Bellman error > {b}'s: {verdict(ci)}. {nums}. Paper: {evidence}."
                                  + (f" ({b}'s loss holds lam times this very residual, so part of the gap is by "
-                                    "construction; the Bellman table below has plain SAC beside it.)"
-                                    if b.startswith("DouBel") else ""))
+                                    "construction" + ("; the Bellman table below has plain SAC beside it" if "SAC"
+                                                      in labels else "") + ".)" if b.startswith("DouBel") else ""))
                     verdicts.append((f"{a}'s Bellman error > {b}'s", ci))
             if claims:
                 lines.append("")
@@ -1316,7 +1325,7 @@ def main():
         other = stale_job(j)
         if other:
             fail(f"{j['folder']} holds a run of another command ({other}); pass another --raw-dir")
-    command = os.environ.get(REPORT_COMMAND) or "python benchmarks/sweep.py " + " ".join(sys.argv[1:])
+    command = os.environ.get(REPORT_COMMAND) or "python benchmarks/sweep.py " + shlex.join(sys.argv[1:])
     if args.dry_run:
         signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `--dry-run | head` ends quietly
         n_done = sum(job_done(j) for j in jobs)
@@ -1326,7 +1335,7 @@ def main():
                   f"{ROOT / j['script']} {' '.join(j['argv'])}")
         return 0
     if args.only_report:
-        write_report(args, command, rewritten=REPORT_COMMAND not in os.environ)
+        write_report(args, command, rewritten=not os.environ.get(REPORT_COMMAND))
         return 0
 
     def on_done(job):
@@ -1335,20 +1344,24 @@ def main():
         report during a long sweep must not have the runner commit a page in the old format."""
         if not args.no_report:
             flags = [*shlex.split(GRID_FLAGS[args.grid]), "--only-report", "--raw-dir", args.raw_dir, "--out-md",
-                     args.out_md]
+                     args.out_md, "--submitit-dir", args.submitit_dir]
             try:
-                p = subprocess.run([sys.executable, __file__, *flags], capture_output=True, text=True,
+                p = subprocess.run([sys.executable, __file__, *flags], capture_output=True, text=True, errors="replace",
                                    env=dict(os.environ, **{REPORT_COMMAND: command}), timeout=1800)
                 if p.returncode != 0:
                     last = (p.stderr.strip().splitlines() or [f"exit code {p.returncode}"])[-1]
                     print(f"sweep.py: the report failed ({last}); the runs go on", flush=True)
                 else:
-                    print(p.stdout.strip().splitlines()[-1], flush=True)
-            except (OSError, subprocess.TimeoutExpired) as e:
+                    print((p.stdout.strip().splitlines() or ["report written"])[-1], flush=True)
+            except Stop:
+                raise
+            except Exception as e:  # noqa: BLE001  (whatever sweep.py is on disk, the study goes on)
                 print(f"sweep.py: the report failed ({type(e).__name__}: {e}); the runs go on", flush=True)
         if args.commit:
             try:
                 commit_run(args, job)
+            except Stop:
+                raise
             except Exception as e:  # noqa: BLE001
                 print(f"sweep.py: the commit failed ({type(e).__name__}: {e}); the runs go on", flush=True)
 

@@ -249,6 +249,13 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             fake_run(raw, "walker-must", variant, seed, [50.0, final / 3, final / 2, 0.9 * final, final], be)
     fake_run(raw, "walker-must", "DouBel (NB)", 1, [50.0, 70.0], [1.0], total=40_000)  # started, not finished
     fake_run(raw, "lam-sweep", "DouBel (H3) --lam 0.01", 1, [50.0, 900.0], [1.0])
+    # SAC seed 1 was restarted afresh under blob bbb (aaa's partial run deleted), then resumed under ccc
+    (job,) = [j for j in sweep.list_jobs("walker-must", sweep.GRIDS["walker-must"], raw)
+              if j["variant"] == "SAC" and j["seed"] == 1]
+    attempts = [{"resumed": r, "script_blob": b * 14, "script_last_commit": b[0] * 7, "wall_s": 60.0}
+                for r, b in ((False, "aaa"), (False, "bbb"), (True, "ccc"))]
+    result = json.loads((Path(job["folder"]) / "result.json").read_text())
+    (Path(job["folder"]) / "result.json").write_text(json.dumps(dict(result, attempts=attempts)))
     (job,) = [j for j in sweep.list_jobs("walker-must", sweep.GRIDS["walker-must"], raw)
               if j["variant"] == "DouBel (NB)" and j["seed"] == 1]
     (Path(job["folder"]) / "result.json").unlink()
@@ -267,7 +274,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
         half = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
         assert row[1] == "3 (1,2,3)" and row[2] == "100,000"
         assert row[3] == f"{x.mean():.0f} ± {half:.0f}"
-        assert row[4] == f"{stats.trim_mean(x, 0.25):.0f} (n<5: no CI)"  # IQM of 3 values: the median here
+        assert row[4] == f"{stats.trim_mean(x, 0.25):.0f} (n<5: no CI)"  # IQM of 3 values: their mean
         assert row[5] == ", ".join(f"{s}: {v:.0f}" for s, v in enumerate(values, 1))
     assert report_row(text, "SAC")[6] == "2608 ± 449" and report_row(text, "DouBel")[6] == "3684 ± 160"
     assert report_row(text, "SAC (T10)")[6] == "381 ± 191" and report_row(text, "SAC + BC (T10)")[1] == "0 ()"
@@ -291,6 +298,8 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert f"| SAC (T10) | 3 | {10 ** (11 / 3):.3g} | {per_seed} | {per_seed} |" in text
     assert "| SAC (T10) | `sac.py --target-every 10` |" in text
     assert "| DouBel | Walker2d-v4 | 2 | 2600 | 1 (0) | - (-) | 1.0 |" in text  # provenance: a run without attempts
+    assert f"| SAC | Walker2d-v4 | 1 | 2000 | 3 (1) | `{'b' * 7}`, `{'c' * 7}` ✱ (bbbbbbb, ccccccc) | 2.0 |" in text
+    assert "Resumed under a newer script version: SAC Walker2d-v4 seed 1." in text
     assert ("**In short** (Walker2d-v4; finished runs per variant: SAC 3, SAC (T10) 3, DouBel 3, DouBel (NB) 0, SAC + "
             "BC (T10) 0). Of the paper's 6 orderings between these variants, on the final return (Table 2's statistic)"
             " and the Bellman error: 3 hold (DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > "
