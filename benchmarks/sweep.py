@@ -110,10 +110,13 @@ GRIDS = {
                              "(T10), DouBel (NB) and SAC + BC (T10), seed 2: ✱ in the last table) crossed versions "
                              "that differ in flag parsing and help text only, not in what a run computes (`git diff "
                              "363074c 9de220f -- sac.py`, `git diff 9de220f a8395e0 -- sac_doubel_nb.py sac_bc.py`)"),
-    "hopper-should": Grid(("SAC", "SAC (T10)", "DouBel"), ("Hopper-v4",), (1, 2, 3, 4, 5), 100_000),
+    # --checkpoint-every 10000: a hard kill (SIGKILL, a machine that stops at once) loses at most 10K steps of a
+    # run, not the scripts' default 50K; checkpoints do not change what a run computes (tests/test_resume.py)
+    "hopper-should": Grid(("SAC", "SAC (T10)", "DouBel"), ("Hopper-v4",), (1, 2, 3, 4, 5), 100_000,
+                          common_flags=("--checkpoint-every", "10000")),
     # App. A.3: "The experimental setting is that of Sec. 6.2, using a three hidden layer critic."
     "lam-sweep": Grid(("DouBel (H3)",), ("Walker2d-v4",), (1, 2, 3), 100_000,
-                      overrides=tuple(("--lam", lam) for lam in LAMS),
+                      overrides=tuple(("--lam", lam) for lam in LAMS), common_flags=("--checkpoint-every", "10000"),
                       note="App. A.3 runs the lam sweep with a three hidden layer critic, so this grid does too"),
     # Table 2: 5 environments x 7 columns, 20 seeds, 500K steps (a cluster's job; the HalfCheetah H3 cells are
     # "-" in the paper, run here all the same so the table has no hole)
