@@ -181,22 +181,16 @@ def test_sac_learning_never_replaces_a_report_unasked(tmp_path, monkeypatch, cap
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("flags, expected", [(["--repeats", 0], "--repeats must be positive"),
-                                             (["--iters", 0], "--iters must be positive"),
-                                             (["--out", "EXISTING"], "exists; pass --overwrite")])  # fmt: skip
-def test_doubel_forward_bad_input_is_one_line(flags, expected, run_script, tmp_path):
+@pytest.mark.parametrize("script, flags, expected", [
+    ("doubel_forward.py", ["--repeats", 0], "--repeats must be positive"),
+    ("doubel_forward.py", ["--iters", 0], "--iters must be positive"),
+    ("doubel_forward.py", ["--out", "EXISTING"], "exists; pass --overwrite"),
+    ("install_sizes.py", ["--python", "3"], "--python '3': expected MAJOR.MINOR"),  # before pip runs
+    ("install_sizes.py", ["--out", "EXISTING"], "exists; pass --overwrite"),
+])  # fmt: skip
+def test_benchmark_bad_input_is_one_line_and_leaves_the_output(script, flags, expected, run_script, tmp_path):
     (tmp_path / "EXISTING").write_text("committed")
     flags = [tmp_path / f if f == "EXISTING" else f for f in flags]
-    p = run_script("benchmarks/doubel_forward.py", *flags)
-    one_line(p, 2, expected, "doubel_forward.py")
-    assert (tmp_path / "EXISTING").read_text() == "committed"
-
-
-@pytest.mark.parametrize("flags, expected", [(["--python", "3"], "--python '3': expected MAJOR.MINOR"),
-                                             (["--out", "EXISTING"], "exists; pass --overwrite")])  # fmt: skip
-def test_install_sizes_bad_input_is_one_line_before_pip_runs(flags, expected, run_script, tmp_path):
-    (tmp_path / "EXISTING").write_text("committed")
-    flags = [tmp_path / f if f == "EXISTING" else f for f in flags]
-    p = run_script("benchmarks/install_sizes.py", *flags)
-    one_line(p, 2, expected, "install_sizes.py")
+    p = run_script(f"benchmarks/{script}", *flags)
+    one_line(p, 2, expected, script)
     assert (tmp_path / "EXISTING").read_text() == "committed"
