@@ -881,22 +881,32 @@ def progress_lines(grid, todo):
     return out
 
 
-def bellman_table(labels, runs_per_label):
-    """Every variant's squared Bellman error: the median over the second half of each run and its largest value."""
+def bellman_table(labels, runs_per_label, total):
+    """Every variant's squared Bellman error: each run's median and largest value over its second half, and its
+    largest value over the whole run with the step it was logged at."""
     out = ["`losses/bellman_error` (the squared soft Bellman residual of the online critics on the training batch, "
-           "every `--log-every` steps), every variant:", "",
-           "| variant | runs | second half: geometric mean over runs of each run's median | per seed (median) | "
-           "per seed (largest logged value) |", "|---|---|---|---|---|"]
+           "every `--log-every` steps), every variant. The second half of a run is its logged steps from half of its "
+           f"last logged step on (steps >= {total // 2:,} of a {total:,}-step run). A largest value far above the "
+           "second half's is a transient (its step says when), not a lasting divergence.", "",
+           "| variant | runs | second half: geometric mean over runs of each run's median | per seed: median, "
+           "second half | per seed: largest, second half | per seed: largest over the run (at step) |",
+           "|---|---|---|---|---|---|"]
     for lab, rs in zip(labels, runs_per_label):
-        per = [(r[0]["seed"], late_bellman(r[2]), max((v for _, v in r[2].get("losses/bellman_error", [])),
-                                                       default=None)) for r in rs]
-        per = [t for t in per if t[1] is not None]
+        per = []
+        for r in rs:
+            pts = r[2].get("losses/bellman_error", [])
+            if late_bellman(r[2]) is None:
+                continue
+            late = max(v for s, v in pts if s >= 0.5 * pts[-1][0])
+            peak = max(pts, key=lambda p: p[1])  # the first step holding the largest value
+            per.append((r[0]["seed"], late_bellman(r[2]), late, peak))
         if not per:
             continue
-        logs = [t[1] for t in per]
-        out.append(f"| {lab} | {len(per)} | {10 ** np.mean(logs):.3g} | "
-                   + ", ".join(f"{seed}: {10 ** m:.3g}" for seed, m, _ in sorted(per)) + " | "
-                   + ", ".join(f"{seed}: {peak:.3g}" for seed, _, peak in sorted(per)) + " |")
+        per.sort(key=lambda t: t[0])
+        out.append(f"| {lab} | {len(per)} | {10 ** np.mean([t[1] for t in per]):.3g} | "
+                   + ", ".join(f"{seed}: {10 ** m:.3g}" for seed, m, _, _ in per) + " | "
+                   + ", ".join(f"{seed}: {late:.3g}" for seed, _, late, _ in per) + " | "
+                   + ", ".join(f"{seed}: {v:.3g} ({s:,})" for seed, _, _, (s, v) in per) + " |")
     return out + [""] if len(out) > 4 else []
 
 
@@ -988,7 +998,8 @@ def write_report(args, command, rewritten):
         (f"- runs made by `python benchmarks/sweep.py --grid <grid>{dirs}` (resumable; each run's exact command is "
          f"in its `result.json`); this page rewritten by `{command}`" if rewritten
          else f"- command: `{command}`"),
-        f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, HEAD `{provenance()['commit']}`",
+        f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on top of HEAD "
+        f"`{provenance()['commit']}` (the runner commits the page after it writes it)",
         "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
         "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
         "100K-step run without a single gradient step.",
@@ -1113,7 +1124,7 @@ def write_report(args, command, rewritten):
                     verdicts.append((f"{a}'s Bellman error > {b}'s", ci))
             if claims:
                 lines.append("")
-            lines += bellman_table(labels, [runs.get((env, lab), []) for lab in labels])
+            lines += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps)
             lines[summary_at:summary_at] = summary_lines(env, labels, finals, verdicts, grid.total_timesteps)
             # figures
             env_tag = slug(env)

@@ -245,7 +245,8 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     finals = {"SAC": [2000.0, 2500.0, 1500.0], "SAC (T10)": [300.0, 200.0, 350.0], "DouBel": [2100.0, 2600.0, 1700.0]}
     for variant, values in finals.items():
         for seed, final in enumerate(values, 1):
-            be = [10.0 ** (3 + seed % 2)] * 4 if variant == "SAC (T10)" else [1.0 + 0.1 * seed] * 4
+            # SAC (T10): an early transient at 25K steps, then 10^(3 + seed % 2) from 50K on (the second half)
+            be = [1e9] + [10.0 ** (3 + seed % 2)] * 3 if variant == "SAC (T10)" else [1.0 + 0.1 * seed] * 4
             fake_run(raw, "walker-must", variant, seed, [50.0, final / 3, final / 2, 0.9 * final, final], be)
     fake_run(raw, "walker-must", "DouBel (NB)", 1, [50.0, 70.0], [1.0], total=40_000)  # started, not finished
     fake_run(raw, "lam-sweep", "DouBel (H3) --lam 0.01", 1, [50.0, 900.0], [1.0])
@@ -293,9 +294,11 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             ) in claims["- DouBel > SAC (final return)"]
     assert f"difference {d:.0f} [{d - half:.0f}, {d + half:.0f}]. Paper:" in claims["- DouBel > SAC (final return)"]
     assert "each run's mean over its evaluations from 80% of the budget on, 2 per run (median), instead of" in text
-    # every variant's Bellman error (seed k of SAC (T10) logs 10^(3 + k % 2)); each variant's script and flags
+    # every variant's Bellman error (seed k of SAC (T10): 1e9 at 25K, 10^(3 + k % 2) after); script and flags
     per_seed = "1: 1e+04, 2: 1e+03, 3: 1e+04"
-    assert f"| SAC (T10) | 3 | {10 ** (11 / 3):.3g} | {per_seed} | {per_seed} |" in text
+    peaks = "1: 1e+09 (25,000), 2: 1e+09 (25,000), 3: 1e+09 (25,000)"
+    assert f"| SAC (T10) | 3 | {10 ** (11 / 3):.3g} | {per_seed} | {per_seed} | {peaks} |" in text
+    assert "(steps >= 50,000 of a 100,000-step run)" in text
     assert "| SAC (T10) | `sac.py --target-every 10` |" in text
     assert "| DouBel | Walker2d-v4 | 2 | 2600 | 1 (0) | - (-) | 1.0 |" in text  # provenance: a run without attempts
     assert f"| SAC | Walker2d-v4 | 1 | 2000 | 3 (1) | `{'b' * 7}`, `{'c' * 7}` ✱ (bbbbbbb, ccccccc) | 2.0 |" in text
