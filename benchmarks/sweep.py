@@ -117,7 +117,10 @@ GRIDS = {
     # App. A.3: "The experimental setting is that of Sec. 6.2, using a three hidden layer critic."
     "lam-sweep": Grid(("DouBel (H3)",), ("Walker2d-v4",), (1, 2, 3), 100_000,
                       overrides=tuple(("--lam", lam) for lam in LAMS), common_flags=("--checkpoint-every", "10000"),
-                      note="App. A.3 runs the lam sweep with a three hidden layer critic, so this grid does too"),
+                      note="App. A.3 runs the lam sweep with a three hidden layer critic, so this grid does too. "
+                           "What A.3 reports (Fig. 8, 20 seeds, 500K steps): lam 0.05, 0.1 and 0.2 perform rather "
+                           "similarly (0.05 slightly above 0.1); 0.01 shows signs of instability (as lam goes to 0 "
+                           "DouBel becomes SAC (T10)); with 0.5 and 1.0 learning becomes slow rather than unstable"),
     # Table 2: 5 environments x 7 columns, 20 seeds, 500K steps (a cluster's job; the HalfCheetah H3 cells are
     # "-" in the paper, run here all the same so the table has no hole)
     "paper": Grid(TABLE2_COLUMNS, ("Walker2d-v4", "Ant-v4", "Hopper-v4", "Humanoid-v4", "HalfCheetah-v4"),
