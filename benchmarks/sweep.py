@@ -130,7 +130,7 @@ GRIDS = {
                  common_flags=("--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "1",
                                "--buffer-size", "1000", "--batch-size", "32", "--log-every", "50")),
 }
-STUDY_GRIDS = ("walker-must", "hopper-should", "lam-sweep")  # the report covers whichever of these are on disk
+STUDY_GRIDS = ("walker-must", "hopper-should", "lam-sweep")  # the report covers those with a finished run
 # The committed study's folders. The defaults write under runs_benchmark/ (git-ignored), so that no command without
 # these flags adds runs to, or rewrites, a committed file.
 STUDY_FLAGS = "--raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/sample_efficiency.md"
@@ -984,7 +984,9 @@ def write_report(args, command, rewritten):
 
     out = Path(args.out_md)
     out.parent.mkdir(parents=True, exist_ok=True)
-    grids = [g for g in STUDY_GRIDS if (Path(args.raw_dir) / g).exists()] if args.grid in STUDY_GRIDS else [args.grid]
+    # the study grids with a finished run (the only files the runner commits, so a clone rebuilds the same page)
+    grids = ([g for g in STUDY_GRIDS if g == args.grid or any((Path(args.raw_dir) / g).glob("*/*/seed*/result.json"))]
+             if args.grid in STUDY_GRIDS else [args.grid])
     stem = out.stem
     dirs = dir_flags(args)
     lines = [

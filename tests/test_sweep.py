@@ -250,6 +250,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             fake_run(raw, "walker-must", variant, seed, [50.0, final / 3, final / 2, 0.9 * final, final], be)
     fake_run(raw, "walker-must", "DouBel (NB)", 1, [50.0, 70.0], [1.0], total=40_000)  # started, not finished
     fake_run(raw, "lam-sweep", "DouBel (H3) --lam 0.01", 1, [50.0, 900.0], [1.0])
+    fake_run(raw, "hopper-should", "SAC", 1, [50.0, 70.0], [1.0], total=40_000)  # a grid with no finished run
     # SAC seed 1 was restarted afresh under blob bbb (aaa's partial run deleted), then resumed under ccc
     (job,) = [j for j in sweep.list_jobs("walker-must", sweep.GRIDS["walker-must"], raw)
               if j["variant"] == "SAC" and j["seed"] == 1]
@@ -261,11 +262,15 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
               if j["variant"] == "DouBel (NB)" and j["seed"] == 1]
     (Path(job["folder"]) / "result.json").unlink()
     (Path(job["folder"]) / "attempts.json").write_text(json.dumps([{"resumed": False, "wall_s": 600.0, "rc": 143}]))
+    (job,) = sweep.list_jobs("hopper-should", sweep.GRIDS["hopper-should"], raw)[:1]
+    (Path(job["folder"]) / "result.json").unlink()
     out = tmp_path / "se.md"
     p = run_sweep("--grid", "walker-must", "--only-report", "--raw-dir", raw, "--out-md", out)
     assert p.returncode == 0, p.stderr
     text = out.read_text()
     assert "PARTIAL: 9 of 25 runs finished" in text and "`abc1234`" in text
+    # only the grids with a finished run: the runner commits finished runs only, so a clone rebuilds the same page
+    assert "## Grid `lam-sweep`" in text and "## Grid `hopper-should`" not in text
     assert ("- DouBel (NB) Walker2d-v4 seed 1: logged up to step 40,000 of 100,000 after 10 min; last evaluation 70 "
             "at step 40,000 (1 attempt(s))") in text
     assert report_row(text, "DouBel (NB)")[1] == "0 ()"  # an unfinished run is no result
