@@ -913,6 +913,29 @@ def bellman_table(labels, runs_per_label, total):
     return out + [""] if len(out) > 4 else []
 
 
+def dirty_scripts_line(results):
+    """For the attempts made in a checkout with uncommitted changes (+dirty): did the script that ran (its git blob)
+    equal the script of the commit named? Returns the sentence for the report."""
+    same, other, unknown = 0, [], 0
+    for result in results:
+        for a in result.get("attempts", []):
+            commit = a.get("commit", "")
+            if not commit.endswith("+dirty"):
+                continue
+            p = subprocess.run(["git", "rev-parse", f"{commit[:-6]}:{result.get('script', '?')}"], cwd=ROOT,
+                               capture_output=True, text=True)
+            if p.returncode != 0 or "script_blob" not in a:
+                unknown += 1
+            elif p.stdout.strip() == a["script_blob"]:
+                same += 1
+            else:
+                other.append(f"{result.get('variant')} seed {result.get('seed')}")
+    return (f" (+dirty: other files of the checkout had uncommitted changes; the script that ran, by its git blob, "
+            f"is that commit's version in {same} of {same + len(other) + unknown} such attempts"
+            + (f"; it differs in {', '.join(other)}" if other else "")
+            + (f"; {unknown} not checkable here (commit or blob missing)" if unknown else "") + ")")
+
+
 def provenance_lines(runs):
     """Every finished run: its attempts, whether it resumed from a checkpoint, the script versions it ran under."""
     crossed = []
@@ -1037,7 +1060,9 @@ def write_report(args, command, rewritten):
         machines = sorted({r[1]["machine"] for rs in runs.values() for r in rs})
         walls = [run_wall_s(r[1]["attempts"]) if "attempts" in r[1] else r[1]["wall_s"] for rs in runs.values()
                  for r in rs]
-        lines += [f"- runs made at commit(s): {', '.join(f'`{c}`' for c in commits)}",
+        dirty = dirty_scripts_line([r[1] for rs in runs.values() for r in rs]) if any(
+            c.endswith("+dirty") for c in commits) else ""
+        lines += [f"- runs made at commit(s): {', '.join(f'`{c}`' for c in commits)}{dirty}",
                   f"- machine(s): {'; '.join(machines)}; one torch thread per run",
                   f"- wall time per run: median {np.median(walls) / 60:.1f} min (min {min(walls) / 60:.1f}, max "
                   f"{max(walls) / 60:.1f}), shared machine; an attempt whose partial run was deleted (restarted "

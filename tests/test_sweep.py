@@ -408,3 +408,20 @@ def test_the_committed_study_page_is_what_its_committed_runs_give(tmp_path):
     committed = numbers((results / "sample_efficiency.md").read_text())
     assert len(committed) >= 10
     assert numbers((tmp_path / "sample_efficiency.md").read_text()) == committed
+
+
+def test_attempts_in_a_dirty_checkout_are_checked_against_their_commits_script():
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+
+    head, blob = git("rev-parse", "--short", "HEAD"), git("rev-parse", "HEAD:sac.py")
+    results = [{"script": "sac.py", "variant": "SAC", "seed": 1, "attempts": [{"commit": f"{head}+dirty",
+                                                                                "script_blob": blob}]},
+               {"script": "sac.py", "variant": "SAC", "seed": 2, "attempts": [{"commit": f"{head}+dirty",
+                                                                                "script_blob": "0" * 40}]},
+               {"script": "sac.py", "variant": "SAC", "seed": 3, "attempts": [{"commit": "0000000+dirty",
+                                                                                "script_blob": blob},
+                                                                               {"commit": head, "script_blob": blob}]}]
+    assert sweep.dirty_scripts_line(results).endswith(
+        "is that commit's version in 1 of 3 such attempts; it differs in SAC seed 2; 1 not checkable here (commit or "
+        "blob missing))")
