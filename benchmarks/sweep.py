@@ -1143,7 +1143,8 @@ def write_report(args, command, rewritten):
                     ci = diff_ci(la, lb)
                     nums = (f"median squared Bellman error over the second half of each run, geometric mean over "
                             f"runs: {a} {10 ** np.mean(la):.3g} (n={len(la)}) vs {b} {10 ** np.mean(lb):.3g} "
-                            f"(n={len(lb)})" if la and lb else "no Bellman error logged")
+                            f"(n={len(lb)})" if la and lb else "no Bellman error logged" if runs.get((env, a)) and
+                            runs.get((env, b)) else "no finished run on a side yet")
                     if ci:
                         nums += (f"; ratio {10 ** ci[0]:.3g}x, 95% CI [{10 ** ci[1]:.3g}x, {10 ** ci[2]:.3g}x] "
                                  "(Welch t on log10)")
