@@ -473,11 +473,16 @@ class Attempt:
             pass
 
 
-def run_wall_s(attempts):
-    """Wall time of the run as it stands: its last from-scratch attempt and the resumes after it (the attempts
+def made_attempts(attempts):
+    """The attempts whose steps the run holds: its last from-scratch attempt and the resumes after it (the attempts
     before that were deleted with their folder; they stay listed in result.json's attempts)."""
     start = max((i for i, a in enumerate(attempts) if not a.get("resumed")), default=0)
-    return round(sum(a.get("wall_s", 0.0) for a in attempts[start:]), 1)
+    return attempts[start:]
+
+
+def run_wall_s(attempts):
+    """Wall time of the run as it stands (its made_attempts)."""
+    return round(sum(a.get("wall_s", 0.0) for a in made_attempts(attempts)), 1)
 
 
 def die_with_parent():
@@ -809,6 +814,12 @@ def fmt(m, h, digits=0):
     return f"{num(m, digits)} ± {num(h, digits)}" if np.isfinite(h) else f"{num(m, digits)} (n=1)"
 
 
+def fmt_n(vals):
+    """mean ± CI (n=N) of a list; fmt already says (n=1) where there is no CI."""
+    s = fmt(*mean_ci(vals))
+    return s if "(n=" in s else f"{s} (n={len(vals)})"
+
+
 def late_bellman(scalars, frac=0.5):
     """log10 of the median squared Bellman error over the last `frac` of the run's logged steps."""
     pts = scalars.get("losses/bellman_error", [])
@@ -918,13 +929,16 @@ def dirty_scripts_line(results):
     equal the script of the commit named? Returns the sentence for the report."""
     same, other, unknown = 0, [], 0
     for result in results:
-        for a in result.get("attempts", []):
+        for a in made_attempts(result.get("attempts", [])):
             commit = a.get("commit", "")
             if not commit.endswith("+dirty"):
                 continue
-            p = subprocess.run(["git", "rev-parse", f"{commit[:-6]}:{result.get('script', '?')}"], cwd=ROOT,
-                               capture_output=True, text=True)
-            if p.returncode != 0 or "script_blob" not in a:
+            try:
+                p = subprocess.run(["git", "rev-parse", f"{commit[:-6]}:{result.get('script', '?')}"], cwd=ROOT,
+                                   capture_output=True, text=True)
+            except OSError:  # no git here
+                p = None
+            if p is None or p.returncode != 0 or "script_blob" not in a:
                 unknown += 1
             elif p.stdout.strip() == a["script_blob"]:
                 same += 1
@@ -949,8 +963,7 @@ def provenance_lines(runs):
     for (env, lab), rs in runs.items():
         for job, result, scalars in sorted(rs, key=lambda r: r[0]["seed"]):
             attempts = result.get("attempts", [])
-            start = max((i for i, a in enumerate(attempts) if not a.get("resumed")), default=0)  # as run_wall_s
-            made = attempts[start:]  # the attempts whose steps the run holds (earlier ones were deleted)
+            made = made_attempts(attempts)  # the attempts whose steps the run holds (earlier ones were deleted)
             blobs = list(dict.fromkeys(a.get("script_blob", "?")[:7] for a in made))
             commits = list(dict.fromkeys(a.get("script_last_commit", "?") for a in made))
             if len(blobs) > 1:
@@ -1008,7 +1021,8 @@ def write_report(args, command, rewritten):
     out = Path(args.out_md)
     out.parent.mkdir(parents=True, exist_ok=True)
     # the study grids with a finished run (the only files the runner commits, so a clone rebuilds the same page)
-    grids = ([g for g in STUDY_GRIDS if g == args.grid or any((Path(args.raw_dir) / g).glob("*/*/seed*/result.json"))]
+    # (the grid asked for alone when none has one yet, e.g. --only-report of a study not started)
+    grids = ([g for g in STUDY_GRIDS if any((Path(args.raw_dir) / g).glob("*/*/seed*/result.json"))] or [args.grid]
              if args.grid in STUDY_GRIDS else [args.grid])
     stem = out.stem
     dirs = dir_flags(args)
@@ -1056,7 +1070,8 @@ def write_report(args, command, rewritten):
             lines += [f"Nothing finished yet. Run: `{rerun}`", ""]
             lines += progress_lines(grid, jobs)
             continue
-        commits = sorted({r[1]["commit"] for rs in runs.values() for r in rs})
+        commits = sorted({a.get("commit", "?") for rs in runs.values() for r in rs
+                          for a in (made_attempts(r[1]["attempts"]) if r[1].get("attempts") else [r[1]])})
         machines = sorted({r[1]["machine"] for rs in runs.values() for r in rs})
         walls = [run_wall_s(r[1]["attempts"]) if "attempts" in r[1] else r[1]["wall_s"] for rs in runs.values()
                  for r in rs]
@@ -1132,8 +1147,7 @@ def write_report(args, command, rewritten):
                     late = diff_ci(lates[a], lates[b])
                     nums += (f". Over the last fifth of the run (each run's mean of its evaluations from step "
                              f"{0.8 * grid.total_timesteps:,.0f} on): {verdict(late).split(' (')[0]}, {a} "
-                             f"{fmt(*mean_ci(lates[a]))} (n={len(lates[a])}) vs {b} {fmt(*mean_ci(lates[b]))} "
-                             f"(n={len(lates[b])})"
+                             f"{fmt_n(lates[a])} vs {b} {fmt_n(lates[b])}"
                              + (f", difference {num(late[0])} [{num(late[1])}, {num(late[2])}]" if late else ""))
                     lines.append(f"- {a} > {b} (final return): {verdict(ci)}. {nums}. Paper: {evidence}.")
                     verdicts.append((f"{a} > {b}", ci))

@@ -421,6 +421,11 @@ def test_attempts_in_a_dirty_checkout_are_checked_against_their_commits_script()
                                                                                 "script_blob": "0" * 40}]},
                {"script": "sac.py", "variant": "SAC", "seed": 3, "attempts": [{"commit": "0000000+dirty",
                                                                                 "script_blob": blob},
+                                                                               {"commit": head, "script_blob": blob,
+                                                                                "resumed": True}]},
+               # an attempt whose steps were deleted (a later one started afresh) is not what the run holds
+               {"script": "sac.py", "variant": "SAC", "seed": 4, "attempts": [{"commit": f"{head}+dirty",
+                                                                                "script_blob": "0" * 40},
                                                                                {"commit": head, "script_blob": blob}]}]
     assert sweep.dirty_scripts_line(results).endswith(
         "is that commit's version in 1 of 3 such attempts; it differs in SAC seed 2; 1 not checkable here (commit or "
