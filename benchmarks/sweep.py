@@ -1268,7 +1268,13 @@ def git(*argv, tries=30):
 def commit_run(args, job):
     """Commit the finished run's small files and the report; nothing else of the checkout (`git commit -- paths`)."""
     folder = Path(job["folder"])
-    files = [folder / "result.json", folder / "attempts.json", *sorted(folder.glob("runs/*/events.out.tfevents.*"))]
+    # and any other finished run the page counts but git does not hold yet (a runner stopped between the two), so
+    # that a clone rebuilds the committed page
+    tracked = set(git("ls-files", "--", os.path.relpath(Path(args.raw_dir).resolve(), ROOT)).stdout.splitlines())
+    others = [f.parent for f in sorted(Path(args.raw_dir).glob("*/*/*/seed*/result.json")) if f.parent != folder
+              and os.path.relpath(f.resolve(), ROOT) not in tracked]
+    files = [f for d in (folder, *others)
+             for f in (d / "result.json", d / "attempts.json", *sorted(d.glob("runs/*/events.out.tfevents.*")))]
     out = Path(args.out_md)
     files += [out, *sorted(out.parent.glob(f"{out.stem}_*.png"))]
     paths = [os.path.relpath(f.resolve(), ROOT) for f in files if f.exists()]
@@ -1276,7 +1282,8 @@ def commit_run(args, job):
         print("sweep.py: --commit: the files are outside the repository; not committed", flush=True)
         return
     msg = (f"sweep {job['grid']}: {job['variant']} {job['env']} seed {job['seed']} finished; "
-           f"{os.path.basename(str(out))} rewritten")
+           f"{os.path.basename(str(out))} rewritten"
+           + (f" (and {len(others)} finished run(s) not committed before)" if others else ""))
     p = git("add", "-f", "--", *paths)
     if p.returncode == 0:
         p = git("commit", "-q", "-m", msg, "--", *paths)

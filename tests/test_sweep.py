@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -430,3 +431,34 @@ def test_attempts_in_a_dirty_checkout_are_checked_against_their_commits_script()
     assert sweep.dirty_scripts_line(results).endswith(
         "is that commit's version in 1 of 3 such attempts; it differs in SAC seed 2; 1 not checkable here (commit or "
         "blob missing))")
+
+
+def test_commit_takes_the_run_and_any_finished_run_left_uncommitted(tmp_path, monkeypatch):
+    """A runner stopped between a run's result.json and its commit leaves a run the page counts and git lacks; the
+    next commit takes it too, so a clone rebuilds the committed page."""
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=tmp_path, capture_output=True, text=True, check=True).stdout
+
+    git("init", "-q")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "root")
+    monkeypatch.setenv("GIT_AUTHOR_NAME", "t")
+    monkeypatch.setenv("GIT_AUTHOR_EMAIL", "t@t")
+    monkeypatch.setenv("GIT_COMMITTER_NAME", "t")
+    monkeypatch.setenv("GIT_COMMITTER_EMAIL", "t@t")
+    monkeypatch.setattr(sweep, "ROOT", tmp_path)
+    raw = tmp_path / "raw"
+    folders = [raw / "g" / "V" / "E" / f"seed{k}" for k in (1, 2, 3)]
+    for folder in folders:
+        (folder / "runs" / "r").mkdir(parents=True)
+        (folder / "attempts.json").write_text("[]")
+        (folder / "runs" / "r" / "events.out.tfevents.1").write_text("e")
+        (folder / "runs" / "r" / "checkpoint.pt").write_text("big")
+    for folder in folders[:2]:
+        (folder / "result.json").write_text("{}")  # seed 3 is still running
+    (tmp_path / "page.md").write_text("page")
+    args = SimpleNamespace(raw_dir=str(raw), out_md=str(tmp_path / "page.md"))
+    sweep.commit_run(args, {"folder": str(folders[0]), "grid": "g", "variant": "V", "env": "E", "seed": 1})
+    assert sorted(git("ls-files").split()) == sorted(
+        ["page.md"] + [f"raw/g/V/E/seed{k}/{f}" for k in (1, 2)
+                       for f in ("attempts.json", "result.json", "runs/r/events.out.tfevents.1")])
+    assert "(and 1 finished run(s) not committed before)" in git("log", "-1", "--format=%s")
