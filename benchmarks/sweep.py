@@ -1271,8 +1271,8 @@ def commit_run(args, job):
     # and any other finished run the page counts but git does not hold yet (a runner stopped between the two), so
     # that a clone rebuilds the committed page
     tracked = set(git("ls-files", "--", os.path.relpath(Path(args.raw_dir).resolve(), ROOT)).stdout.splitlines())
-    others = [f.parent for f in sorted(Path(args.raw_dir).glob("*/*/*/seed*/result.json")) if f.parent != folder
-              and os.path.relpath(f.resolve(), ROOT) not in tracked]
+    others = [f.parent for f in sorted(Path(args.raw_dir).glob("*/*/*/seed*/result.json"))
+              if f.parent.resolve() != folder.resolve() and os.path.relpath(f.resolve(), ROOT) not in tracked]
     files = [f for d in (folder, *others)
              for f in (d / "result.json", d / "attempts.json", *sorted(d.glob("runs/*/events.out.tfevents.*")))]
     out = Path(args.out_md)

@@ -456,7 +456,8 @@ def test_commit_takes_the_run_and_any_finished_run_left_uncommitted(tmp_path, mo
     for folder in folders[:2]:
         (folder / "result.json").write_text("{}")  # seed 3 is still running
     (tmp_path / "page.md").write_text("page")
-    args = SimpleNamespace(raw_dir=str(raw), out_md=str(tmp_path / "page.md"))
+    monkeypatch.chdir(tmp_path)  # a relative --raw-dir, as the study's, and the job's folder absolute, as the runner's
+    args = SimpleNamespace(raw_dir="raw", out_md="page.md")
     sweep.commit_run(args, {"folder": str(folders[0]), "grid": "g", "variant": "V", "env": "E", "seed": 1})
     assert sorted(git("ls-files").split()) == sorted(
         ["page.md"] + [f"raw/g/V/E/seed{k}/{f}" for k in (1, 2)
