@@ -908,12 +908,12 @@ def bellman_table(labels, runs_per_label, total):
     for lab, rs in zip(labels, runs_per_label):
         per = []
         for r in rs:
-            pts = r[2].get("losses/bellman_error", [])
-            if late_bellman(r[2]) is None:
+            pts, median = r[2].get("losses/bellman_error", []), late_bellman(r[2])
+            if median is None:
                 continue
             late = max(v for s, v in pts if s >= 0.5 * pts[-1][0])
             peak = max(pts, key=lambda p: p[1])  # the first step holding the largest value
-            per.append((r[0]["seed"], late_bellman(r[2]), late, peak))
+            per.append((r[0]["seed"], median, late, peak))
         if not per:
             continue
         per.sort(key=lambda t: t[0])
