@@ -833,7 +833,8 @@ def late_bellman(scalars, frac=0.5):
 
 # (a, b, what, paper's evidence): the paper claims mean(a) > mean(b) for the quantity
 # Pairs whose order the paper reports. For the pairs in Table 2 the claimed direction is that of the paper's means for
-# the same environment (e.g. on Hopper its SAC beats its DouBel); the others hold for every environment.
+# the same environment (e.g. on Hopper its SAC beats its DouBel), and the evidence says where the paper's own two
+# 95% CIs overlap (that one does); the others hold for every environment.
 TABLE2_PAIRS = [("DouBel", "SAC (T10)"), ("DouBel", "SAC"), ("DouBel (NB)", "SAC"), ("SAC", "SAC (T10)")]
 OTHER_CLAIMS = [
     ("DouBel", "SAC + BC (T10)", "return", "App. A.2 / Fig. 7: the model losses do not stabilise FQE at a target "
@@ -850,9 +851,11 @@ def claims_for(env, labels):
     for a, b in TABLE2_PAIRS:
         if base in PAPER_TABLE2 and a in labels and b in labels:
             pa, pb = (PAPER_TABLE2[base][TABLE2_COLUMNS.index(v)] for v in (a, b))
-            if float(pa.split()[0]) < float(pb.split()[0]):
+            (ma, ha), (mb, hb) = ((float(x) for x in cell.split(" ± ")) for cell in (pa, pb))
+            if ma < mb:
                 a, b, pa, pb = b, a, pb, pa
-            out.append((a, b, "return", f"Table 2 ({base}, 500K steps): {a} {pa} vs {b} {pb}"))
+            overlap = "; the paper's two 95% CIs overlap" if abs(ma - mb) <= ha + hb else ""
+            out.append((a, b, "return", f"Table 2 ({base}, 500K steps): {a} {pa} vs {b} {pb}{overlap}"))
     return out + [c for c in OTHER_CLAIMS if c[0] in labels and c[1] in labels]
 
 

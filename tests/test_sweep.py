@@ -290,6 +290,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert "undecided" in claims["- DouBel > SAC (final return)"]
     assert "**holds**" in claims["- SAC (T10) Bellman error > DouBel's"]
     assert "**does not hold**" not in text
+    assert "overlap" not in claims["- DouBel > SAC (final return)"]  # Walker2d: 3684 ± 160 vs 2608 ± 449
     # the second look: each run's mean of its evaluations at 80K and 100K (0.9 final and final), Welch's CI
     a, b = 0.95 * np.array(finals["DouBel"]), 0.95 * np.array(finals["SAC"])
     va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 3
@@ -323,6 +324,16 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert "Of the paper's 0" not in text
     for png in ("se_walker-must_Walker2d-v4_returns.png", "se_walker-must_Walker2d-v4_bellman.png"):
         assert (tmp_path / png).stat().st_size > 5000
+
+
+def test_a_claimed_ordering_says_where_the_papers_own_cis_overlap():
+    labels = ("SAC", "SAC (T10)", "DouBel")
+    claims = {(a, b): ev for a, b, what, ev in sweep.claims_for("Hopper-v4", labels) if what == "return"}
+    # Hopper's Table 2: SAC 2778 ± 248 > DouBel 2387 ± 300 (391 apart, CIs 548 wide together: they overlap);
+    # DouBel 2387 ± 300 > SAC (T10) 1676 ± 400 (711 apart, 700 together: they do not)
+    assert set(claims) == {("SAC", "DouBel"), ("DouBel", "SAC (T10)"), ("SAC", "SAC (T10)")}
+    assert claims["SAC", "DouBel"].endswith("SAC 2778 ± 248 vs DouBel 2387 ± 300; the paper's two 95% CIs overlap")
+    assert "overlap" not in claims["DouBel", "SAC (T10)"] and "overlap" not in claims["SAC", "SAC (T10)"]
 
 
 FAKE_SCRIPT = """
