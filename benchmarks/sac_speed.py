@@ -16,12 +16,13 @@ shared machine they move the absolute numbers.
     python benchmarks/sac_speed.py --out benchmarks/results/sac_speed.md --overwrite
     python benchmarks/sac_speed.py --programs "stable-baselines3 SAC" sac.py "sac.py --bf16"   # the opt-in bf16
     python benchmarks/sac_speed.py --learning-check                  # does --bf16 learn as fp32 does? (hours)
+    python benchmarks/sac_speed.py --learning-check --check-dir benchmarks/results --check-seeds 4 5 6  # extend ours
 
 The learning check (`--learning-check`) runs sac_doubel.py (--check-script) for 30K steps (10K random, 20K learning)
 on Hopper-v4 and Walker2d-v4, seeds 1-3, fp32 and --bf16, ONE run at a time, one thread each; each finished run
-is kept as JSON in benchmarks/results/speed_learning_check_raw/ (so the check resumes where it stopped), and the
-report benchmarks/results/speed_learning_check.md + .png (final returns, Bellman-error curves) is rewritten after
-every run.
+is kept as JSON in <check-dir>/speed_learning_check_raw/ (so the check resumes where it stopped), and the report
+<check-dir>/speed_learning_check.md + .png (final returns, Bellman-error curves) is rewritten after every run.
+The committed check is --check-dir benchmarks/results; the default, runs_benchmark, leaves it alone.
 
 Needs `pip install -r benchmarks/requirements-speed.txt` (stable-baselines3, a benchmark-only dependency).
 """
@@ -85,6 +86,8 @@ class Args:
     """seeds of the learning check"""
     check_steps: int = 30_000
     """environment steps of each learning-check run"""
+    check_dir: str = "runs_benchmark"
+    """learning check: folder of its runs (speed_learning_check_raw/) and report (ours: benchmarks/results)"""
     report_only: bool = False
     """learning check: rewrite the report from the runs kept so far, run nothing"""
     sb3_child: bool = False
@@ -223,8 +226,6 @@ def busy_processes(limit=6):
         rows.append(f"{cmd[:70]} ({pcpu}%)")
     return rows[:limit]
 
-CHECK_RAW = ROOT / "benchmarks" / "results" / "speed_learning_check_raw"
-CHECK_MD = ROOT / "benchmarks" / "results" / "speed_learning_check.md"
 VARIANT_FLAGS = {"fp32": [], "bf16": ["--bf16"]}
 
 
@@ -240,11 +241,17 @@ def learning_check(args):
         fail(f"{script} does not exist")
     if args.check_steps <= 10_000 or not args.check_seeds or not args.check_envs:
         fail("--check-steps must be > 10000 (the scripts' --learning-starts), with at least one seed and env")
-    CHECK_RAW.mkdir(parents=True, exist_ok=True)
+    check_raw = Path(args.check_dir) / "speed_learning_check_raw"
+    try:
+        check_raw.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        fail(f"cannot write to --check-dir {args.check_dir}: {e.strerror}")
+    if not os.access(check_raw, os.W_OK):
+        fail(f"cannot write to --check-dir {args.check_dir}")
     jobs = [(env_id, variant, seed) for seed in args.check_seeds for env_id in args.check_envs
             for variant in VARIANT_FLAGS]
     for env_id, variant, seed in [] if args.report_only else jobs:
-        out = CHECK_RAW / f"{env_id}__{variant}__{seed}.json"
+        out = check_raw / f"{env_id}__{variant}__{seed}.json"
         if out.exists():
             continue
         cmd = [sys.executable, str(script), "--env-id", env_id, "--seed", str(seed), "--threads", "1",
@@ -271,7 +278,7 @@ def learning_check(args):
 
 
 def learning_check_report(args):
-    """benchmarks/results/speed_learning_check.md and .png from the runs kept in speed_learning_check_raw/."""
+    """<check-dir>/speed_learning_check.md and .png from the runs kept in <check-dir>/speed_learning_check_raw/."""
     import json
 
     import matplotlib
@@ -280,14 +287,16 @@ def learning_check_report(args):
     import matplotlib.pyplot as plt
     import numpy as np
 
-    runs = [json.loads(p.read_text()) for p in sorted(CHECK_RAW.glob("*.json"))]
+    check_md = Path(args.check_dir) / "speed_learning_check.md"
+    runs = [json.loads(p.read_text()) for p in sorted((check_md.parent / "speed_learning_check_raw").glob("*.json"))]
     if not runs:
         print("no learning-check runs yet")
         return
     envs = [e for e in args.check_envs if any(r["env_id"] == e for r in runs)]
     lines = ["# Learning check of --bf16: fp32 and bf16 side by side", "",
-             "Command: `python benchmarks/sac_speed.py --learning-check` (one run at a time; each run's own command,"
-             " commit, machine and script checksum in `speed_learning_check_raw/*.json`).  ",
+             f"Command: `python benchmarks/sac_speed.py --learning-check --check-dir {args.check_dir}` (one run at a "
+             "time; each run's own command, commit, machine and script checksum in `speed_learning_check_raw/*.json`)."
+             "  ",
              "Script(s): " + ", ".join(sorted({f"{Path(r['script']).name} (sha256 {r['script_sha256']}, "
                                                 f"commit {r['provenance']['commit']})" for r in runs})) + ".  ",
              "Machine(s): " + "; ".join(sorted({r["provenance"]["machine"] for r in runs})) + ".  ",
@@ -329,13 +338,13 @@ def learning_check_report(args):
                 ax.set_yscale("log")
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(CHECK_MD.with_suffix(".png"), dpi=110)
+    fig.savefig(check_md.with_suffix(".png"), dpi=110)
     plt.close(fig)
     marker = "<!-- conclusion -->"
-    old = CHECK_MD.read_text() if CHECK_MD.exists() else ""
+    old = check_md.read_text() if check_md.exists() else ""
     conclusion = old[old.index(marker):] if marker in old else f"{marker}\n## Conclusion\n\n(to be written)\n"
-    CHECK_MD.write_text("\n".join(lines) + "\n" + conclusion)
-    print(f"wrote {CHECK_MD} ({len(runs)} runs)")
+    check_md.write_text("\n".join(lines) + "\n" + conclusion)
+    print(f"wrote {check_md} ({len(runs)} runs)")
 
 
 def report(args, prov, results, loads, busy_before, rounds_done):

@@ -1086,7 +1086,8 @@ def write_report(args, command, rewritten):
                   f"{max(walls) / 60:.1f}), shared machine; an attempt whose partial run was deleted (restarted "
                   "from scratch) is not counted",
                   f"- each run: `python <script> --env-id <env> --seed <K> --total-timesteps {grid.total_timesteps} "
-                  "--threads 1 <variant flags>` in its job folder (exact commands in each `result.json`)", "",
+                  "--threads 1 <variant flags>" + "".join(" " + f for f in grid.common_flags) + "` in its job "
+                  "folder (exact commands in each `result.json`)", "",
                   "| variant | script and flags |", "|---|---|",
                   *(f"| {v} | `{VARIANTS[v][0]}{''.join(' ' + f for f in VARIANTS[v][1])}`"
                     + (f" ({VARIANT_NOTES[v]})" if v in VARIANT_NOTES else "") + " |" for v in grid.variants), ""]

@@ -187,6 +187,7 @@ def test_sac_learning_never_replaces_a_report_unasked(tmp_path, monkeypatch, cap
     ("doubel_forward.py", ["--out", "EXISTING"], "exists; pass --overwrite"),
     ("install_sizes.py", ["--python", "3"], "--python '3': expected MAJOR.MINOR"),  # before pip runs
     ("install_sizes.py", ["--out", "EXISTING"], "exists; pass --overwrite"),
+    ("sac_speed.py", ["--learning-check", "--check-dir", "/proc/nope"], "cannot write to --check-dir /proc/nope"),
 ])  # fmt: skip
 def test_benchmark_bad_input_is_one_line_and_leaves_the_output(script, flags, expected, run_script, tmp_path):
     (tmp_path / "EXISTING").write_text("committed")
@@ -194,3 +195,21 @@ def test_benchmark_bad_input_is_one_line_and_leaves_the_output(script, flags, ex
     p = run_script(f"benchmarks/{script}", *flags)
     one_line(p, 2, expected, script)
     assert (tmp_path / "EXISTING").read_text() == "committed"
+
+
+def test_speed_learning_check_writes_where_it_is_told_and_by_default_not_over_the_committed_one(run_script, tmp_path):
+    committed = ROOT / "benchmarks" / "results" / "speed_learning_check.md"
+    before = committed.read_text()
+    raw = tmp_path / "mine" / "speed_learning_check_raw"
+    raw.mkdir(parents=True)
+    for p in sorted((committed.parent / "speed_learning_check_raw").glob("Hopper-v4__*__1.json")):
+        shutil.copy(p, raw)
+    p = run_script("benchmarks/sac_speed.py", "--learning-check", "--report-only", "--check-dir", tmp_path / "mine")
+    assert p.returncode == 0, p.stderr
+    page = (tmp_path / "mine" / "speed_learning_check.md").read_text()
+    assert f"--learning-check --check-dir {tmp_path / 'mine'}`" in page
+    assert "| Hopper-v4 | fp32 | 1 |" in page and "| Hopper-v4 | bf16 | 1 |" in page and "| Walker2d-v4 |" not in page
+    p = run_script("benchmarks/sac_speed.py", "--learning-check", "--report-only")  # the default folder: none yet
+    assert p.returncode == 0 and "no learning-check runs yet" in p.stdout, p.stderr
+    assert load_module("sac_speed").Args().check_dir == "runs_benchmark"
+    assert committed.read_text() == before

@@ -539,10 +539,10 @@ def test_capture_video_records_evaluations_and_does_not_change_training(run_scri
 
 
 def test_the_machinery_block_is_identical_in_every_training_script():
-    """Guards, run folder, checkpoint and resume are one block, character for character the same in all five scripts,
+    """Guards, run folder, checkpoint and resume are one block, character for character the same in all six scripts,
     so that the pair diffs show the idea only."""
     blocks = set()
-    for script in ("sac.py", "sac_doubel.py", "sac_doubel_nb.py", "dqn.py", "dqn_doubel.py"):
+    for script in ("sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py", "dqn.py", "dqn_doubel.py"):
         text = (ROOT / script).read_text()
         start, end = text.index("# --- machinery:"), text.index("# --- end of machinery")
         blocks.add(text[start:end])
