@@ -14,6 +14,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def shown_dir(path):
+    """A folder as a report names it: "the repository root" for ours, not this machine's absolute path."""
+    return "the repository root" if Path(path).resolve() == ROOT else f"`{path}`"
+
+
 def fail(message, code=2):
     """Bad input or a failed benchmark: one line on stderr, then exit (2 = bad input, before any work)."""
     print(f"{os.path.basename(sys.argv[0])}: error: {message}", file=sys.stderr)

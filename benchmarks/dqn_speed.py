@@ -30,7 +30,7 @@ from pathlib import Path
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CLOCKED, ROOT, fail, provenance, run_checked  # noqa: E402
+from common import CLOCKED, ROOT, fail, provenance, run_checked, shown_dir  # noqa: E402
 
 SB3 = "stable-baselines3 DQN"
 OURS = ("dqn.py", "dqn_doubel.py")
@@ -216,7 +216,7 @@ def main(args):
         f"{args.warmup} steps before learning, then {args.steps} learning steps (one gradient step of batch 256 per "
         f"environment step, target copied every step, 3x256 networks), the last {args.steps - args.skip} timed; "
         f"{args.threads} torch thread(s) per run; seed 1; {args.rounds} rounds per environment, the programs in "
-        f"turn; our scripts from `{Path(args.script_dir).resolve()}`{' with ' + args.extra if args.extra else ''}.  ",
+        f"turn; our scripts from {shown_dir(args.script_dir)}{' with ' + args.extra if args.extra else ''}.  ",
         f"1-minute load average before each run: {min(loads):.2f} to {max(loads):.2f} on {os.cpu_count()} cores. "
         "Other busy processes (ps %CPU, averaged over each one's life) at the start: "
         + ("; ".join(busy_before) or "none") + ". At the end: " + ("; ".join(busy_after) or "none") + ".",

@@ -40,7 +40,7 @@ from pathlib import Path
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CLOCKED, ROOT, fail, provenance, run_checked  # noqa: E402
+from common import CLOCKED, ROOT, fail, provenance, run_checked, shown_dir  # noqa: E402
 
 SB3 = "stable-baselines3 SAC"
 OURS = ("sac.py", "sac_doubel.py", "sac_doubel_nb.py")
@@ -362,7 +362,7 @@ def report(args, prov, results, loads, busy_before, rounds_done):
         f"{prov['date']}.  ",
         f"{args.env_id}; {args.warmup} random steps, then {args.steps} learning steps (one gradient step of batch "
         f"256 per environment step), the last {timed} timed; {args.threads} torch thread(s) per run unless the "
-        f"program says otherwise; seed 1; our scripts (from `{Path(args.script_dir).resolve()}`) with "
+        f"program says otherwise; seed 1; our scripts (from {shown_dir(args.script_dir)}) with "
         f"--target-every {args.target_every}{' ' + args.extra if args.extra else ''}; {rounds_done} rounds, the "
         "programs in turn, the order rotating.  ",
         f"1-minute load average before each run: {min(loads):.2f} to {max(loads):.2f} on {os.cpu_count()} cores. "
