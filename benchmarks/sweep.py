@@ -25,8 +25,9 @@ the paper's orderings marked holds / does not hold / undecided).
 The defaults write under runs_benchmark/ (git-ignored). The committed study lives in benchmarks/results/ and is
 extended with STUDY_FLAGS (`--raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/sample_efficiency.md`):
 
-    python benchmarks/sweep.py --grid walker-must --workers 2 --raw-dir benchmarks/results/sweep_raw \
-        --out-md benchmarks/results/sample_efficiency.md --commit          # the study on this machine, resumable
+    python benchmarks/sweep.py --grid walker-must hopper-should lam-sweep --workers 2 \
+        --raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/sample_efficiency.md --commit
+                                                    # the whole study on this machine, one queue, resumable
     python benchmarks/sweep.py --grid paper --dry-run                        # the full Table 2 grid: 700 jobs
     python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition cpu --timeout-min 1440
     python benchmarks/sweep.py --variants SAC DouBel --envs Hopper-v4 --seeds 1 2 3 --total-timesteps 50000 \
@@ -150,8 +151,8 @@ class Args:
     """Runs a grid of training runs, resumably, here or on SLURM. The grids, the folders and the committed study:
     the top of benchmarks/sweep.py; the report it writes: benchmarks/results/sample_efficiency.md."""
 
-    grid: str = "walker-must"
-    """named grid: walker-must, hopper-should, lam-sweep, paper, tiny"""
+    grid: tuple[str, ...] = ("walker-must",)
+    """named grid(s): walker-must, hopper-should, lam-sweep, paper, tiny; several run as one queue, in that order"""
     variants: tuple[str, ...] = ()
     """run these variants (labels of the table at the top of this file) instead of the grid's"""
     envs: tuple[str, ...] = ()
@@ -210,6 +211,11 @@ def is_custom(args):
     """Whether the flags make a grid of their own (other variants, environments or budget than the named grid)."""
     base = GRIDS[args.grid]
     return bool(args.variants or args.envs) or args.total_timesteps not in (0, base.total_timesteps)
+
+
+def is_custom_flags(args):
+    """Whether any flag that makes a grid of its own is given (before the grid is known)."""
+    return bool(args.variants or args.envs or args.total_timesteps)
 
 
 def selected_grid(args):
@@ -1252,7 +1258,9 @@ def write_report(args, command, rewritten):
               "- `python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition <partition> "
               "--timeout-min 1440 --array-parallelism 256`: Table 2 in full (5 environments x 7 columns x 20 seeds, "
               "500K steps: 700 jobs) as one SLURM array through submitit; a job that is preempted or reaches its "
-              "time limit is requeued and resumes from its checkpoint. `--dry-run` lists the jobs.", ""]
+              "time limit is requeued and resumes from its checkpoint. `--dry-run` lists the jobs.",
+              f"- `python benchmarks/sweep.py --grid walker-must hopper-should lam-sweep --workers 2{dirs}`: the "
+              "three study grids as one queue, in that order (what is finished is skipped).", ""]
     tmp = Path(str(out) + ".tmp")
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, out)
@@ -1378,32 +1386,41 @@ def gym_registry():
 
 
 def main():
-    args = tyro.cli(Args)
-    check_args(args)
-    name, grid, GRID_FLAGS[name] = selected_grid(args)
-    GRIDS[name] = grid
-    flags = list(grid.common_flags)
-    every = int(flags[flags.index("--eval-every") + 1]) if "--eval-every" in flags else SCRIPTS_EVAL_EVERY
-    if not args.only_report and grid.total_timesteps < every:  # a smoke test of the runner may want that
-        print(f"sweep.py: warning: --total-timesteps {grid.total_timesteps:,} is below the scripts' evaluation "
-              f"interval ({every:,} steps): no run will have an evaluation for the report", file=sys.stderr)
-    if not args.only_report:
-        check_action_spaces(grid)
-    args.grid = name  # a grid with another budget has its own folders, and the report covers it alone
-    jobs = list_jobs(args.grid, grid, args.raw_dir, args.seeds)
-    for j in jobs:
-        other = stale_job(j)
-        if other:
-            fail(f"{j['folder']} holds a run of another command ({other}); pass another --raw-dir")
-    command = os.environ.get(REPORT_COMMAND) or "python benchmarks/sweep.py " + shlex.join(sys.argv[1:])
-    if args.dry_run:
-        signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `--dry-run | head` ends quietly
-        n_done = sum(job_done(j) for j in jobs)
-        print(f"# grid {args.grid}: {len(jobs)} jobs ({n_done} done), launcher {args.launcher}")
+    cli = tyro.cli(Args)
+    if len(cli.grid) != 1 and (is_custom_flags(cli) or cli.seeds or cli.only_report or not cli.grid):
+        fail("several grids (or none) take no --variants, --envs, --total-timesteps, --seeds or --only-report: "
+             "name one grid for those")
+    per_grid = []  # (Args of one named grid, Grid, its jobs), in the order given
+    for one in cli.grid:
+        args = replace(cli, grid=one)
+        check_args(args)
+        name, grid, GRID_FLAGS[name] = selected_grid(args)
+        GRIDS[name] = grid
+        flags = list(grid.common_flags)
+        every = int(flags[flags.index("--eval-every") + 1]) if "--eval-every" in flags else SCRIPTS_EVAL_EVERY
+        if not args.only_report and grid.total_timesteps < every:  # a smoke test of the runner may want that
+            print(f"sweep.py: warning: --total-timesteps {grid.total_timesteps:,} is below the scripts' evaluation "
+                  f"interval ({every:,} steps): no run will have an evaluation for the report", file=sys.stderr)
+        if not args.only_report:
+            check_action_spaces(grid)
+        args.grid = name  # a grid with another budget has its own folders, and the report covers it alone
+        jobs = list_jobs(args.grid, grid, args.raw_dir, args.seeds)
         for j in jobs:
-            print(f"{'done' if job_done(j) else 'todo'}  cd {j['folder']} && OMP_NUM_THREADS=1 python "
-                  f"{ROOT / j['script']} {' '.join(j['argv'])}")
+            other = stale_job(j)
+            if other:
+                fail(f"{j['folder']} holds a run of another command ({other}); pass another --raw-dir")
+        per_grid.append((args, grid, jobs))
+    command = os.environ.get(REPORT_COMMAND) or "python benchmarks/sweep.py " + shlex.join(sys.argv[1:])
+    if cli.dry_run:
+        signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `--dry-run | head` ends quietly
+        for args, _, jobs in per_grid:
+            n_done = sum(job_done(j) for j in jobs)
+            print(f"# grid {args.grid}: {len(jobs)} jobs ({n_done} done), launcher {args.launcher}")
+            for j in jobs:
+                print(f"{'done' if job_done(j) else 'todo'}  cd {j['folder']} && OMP_NUM_THREADS=1 python "
+                      f"{ROOT / j['script']} {' '.join(j['argv'])}")
         return 0
+    args, _, jobs = per_grid[0]
     if args.only_report:
         write_report(args, command, rewritten=not os.environ.get(REPORT_COMMAND))
         return 0
@@ -1413,7 +1430,7 @@ def main():
         written by the sweep.py on disk now, in a child, not by the one this runner loaded hours ago: an edit of the
         report during a long sweep must not have the runner commit a page in the old format."""
         if not args.no_report:
-            flags = [*shlex.split(GRID_FLAGS[args.grid]), "--only-report", "--raw-dir", args.raw_dir, "--out-md",
+            flags = [*shlex.split(GRID_FLAGS[job["grid"]]), "--only-report", "--raw-dir", args.raw_dir, "--out-md",
                      args.out_md, "--submitit-dir", args.submitit_dir]
             try:
                 p = subprocess.run([sys.executable, __file__, *flags], capture_output=True, text=True, errors="replace",
@@ -1436,13 +1453,17 @@ def main():
                 print(f"sweep.py: the commit failed ({type(e).__name__}: {e}); the runs go on", flush=True)
 
     t0 = time.time()
-    if args.launcher == "local":
+    jobs = [j for _, _, grid_jobs in per_grid for j in grid_jobs]
+    if args.launcher == "local":  # one pool for all the grids: a core freed at the end of one starts the next
         n_done, n_failed, n_skipped = run_local(args, jobs, on_done)
-    else:
-        n_done, n_failed, n_skipped = run_submitit(args, jobs, on_done)
+    else:  # one job array (submitit folder) per grid
+        n_done = n_failed = n_skipped = 0
+        for grid_args, _, grid_jobs in per_grid:
+            counts = run_submitit(grid_args, grid_jobs, on_done)
+            n_done, n_failed, n_skipped = (x + y for x, y in zip((n_done, n_failed, n_skipped), counts))
     left = sum(not job_done(j) for j in jobs)
-    print(f"sweep {args.grid}: {n_done} runs finished now, {n_failed} failed, {left} of {len(jobs)} not finished "
-          f"({(time.time() - t0) / 60:.1f} min)", flush=True)
+    print(f"sweep {' '.join(a.grid for a, _, _ in per_grid)}: {n_done} runs finished now, {n_failed} failed, {left} "
+          f"of {len(jobs)} not finished ({(time.time() - t0) / 60:.1f} min)", flush=True)
     if n_skipped:
         print(f"sweep.py: {n_skipped} runs not started: their script is missing or uncommitted", file=sys.stderr)
     if n_failed:

@@ -117,6 +117,36 @@ def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_stud
     assert "benchmarks/results" not in p.stdout
 
 
+def test_several_grids_are_one_queue_and_each_run_gets_its_own_grids_report(tmp_path, monkeypatch):
+    p = run_sweep("--grid", "tiny", "hopper-should", "--dry-run", "--raw-dir", tmp_path / "raw")
+    assert p.returncode == 0, p.stderr
+    assert [line for line in p.stdout.splitlines() if line.startswith("#")] == [
+        "# grid tiny: 4 jobs (0 done), launcher local", "# grid hopper-should: 15 jobs (0 done), launcher local"]
+    for bad in (["--seeds", "1"], ["--total-timesteps", "2000"], ["--only-report"], ["--envs", "Ant-v4"]):
+        p = run_sweep("--grid", "tiny", "hopper-should", *bad, "--dry-run", "--raw-dir", tmp_path / "raw")
+        assert p.returncode == 2 and "several grids (or none) take no" in p.stderr, (bad, p.stderr)
+    calls, children = [], []
+
+    def fake_run_local(args, jobs, on_done):  # what the local launcher is given, and one finished run of each grid
+        calls.append((args.workers, [j["grid"] for j in jobs]))
+        on_done(jobs[0])
+        on_done(jobs[-1])
+        return 2, 0, 0
+
+    def fake_run(cmd, **kwargs):
+        children.append(cmd)
+        return SimpleNamespace(returncode=0, stdout="report: x", stderr="")
+
+    monkeypatch.setattr(sweep, "run_local", fake_run_local)
+    monkeypatch.setattr(sweep.subprocess, "run", fake_run)
+    monkeypatch.setattr(sys, "argv", ["sweep.py", "--grid", "tiny", "hopper-should", "--workers", "2", "--raw-dir",
+                                      str(tmp_path / "raw"), "--out-md", str(tmp_path / "se.md"), "--allow-dirty"])
+    assert sweep.main() == 0
+    assert calls == [(2, ["tiny"] * 4 + ["hopper-should"] * 15)]  # one pool: a freed core starts the next grid
+    assert [c[2:5] for c in children] == [["--grid", "tiny", "--only-report"],
+                                          ["--grid", "hopper-should", "--only-report"]]
+
+
 def test_a_folder_holding_another_command_stops_the_runner(tmp_path):
     p = run_sweep(*tiny_args(tmp_path, "--dry-run"))
     first = next(line for line in p.stdout.splitlines() if line.startswith("todo")).split(" && ")[0][len("todo  cd "):]
