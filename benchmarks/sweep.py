@@ -847,6 +847,12 @@ OTHER_CLAIMS = [
      "update of 10 the way DouBel does"),
     ("SAC (T10)", "DouBel", "bellman", "Fig. 4 / Sec. 6.2: with the fast target the Bellman error of SAC (T10) blows "
      "up, DouBel's remains a lot more contained"),
+    # App. A.3 / Fig. 8 (the lam sweep): what its text says of the two ends against the lam of Sec. 6.2 (0.1); that
+    # 0.05, 0.1 and 0.2 "perform rather similarly" is no ordering, so it is not tested
+    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.01", "return", "App. A.3 / Fig. 8: with lam 0.01 DouBel \"shows "
+     "signs of instability\" (as lam goes to 0 it becomes SAC (T10))"),
+    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.5", "return", "App. A.3 / Fig. 8: with lam 0.5 and 1.0 \"learning "
+     "becomes slow\""),
 ]
 
 
@@ -998,8 +1004,9 @@ def summary_lines(env, labels, finals, verdicts, budget):
     seeds = ", ".join(f"{lab} {len(finals[lab])}" for lab in labels)
     out = [f"**In short** ({env}; finished runs per variant: {seeds})."]
     if verdicts:
+        bellman = any("Bellman" in claim for claim, _ in verdicts)
         out[0] += (f" Of the paper's {len(verdicts)} orderings between these variants, on the final return (Table 2's "
-                   "statistic) and the Bellman error: "
+                   "statistic)" + (" and the Bellman error" if bellman else "") + ": "
                    + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()
                                if c or k != list(groups)[3]) + ".")
     paper_mean = {lab: float(table2_cell(env, lab).split()[0]) for lab in labels if table2_cell(env, lab) != "-"}

@@ -352,6 +352,12 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     # a grid whose variants the paper orders nowhere (the lam sweep) gets no "0 orderings" sentence
     assert "**In short** (Walker2d-v4; finished runs per variant: DouBel (H3) --lam 0.01 1, " in text
     assert "Of the paper's 0" not in text
+    # ... but App. A.3's two ends against lam 0.1, on the return only, untestable with one run of lam 0.01
+    assert ("Of the paper's 2 orderings between these variants, on the final return (Table 2's statistic): 0 hold; 0 "
+            "do not hold (the opposite is significant); 0 are undecided; 2 cannot be tested yet (fewer than 2 runs on "
+            "a side) (DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5)"
+            ) in text
+    assert '- DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5 (final return): undecided (fewer than 2 runs on a side)' in text
     for png in ("se_walker-must_Walker2d-v4_returns.png", "se_walker-must_Walker2d-v4_bellman.png"):
         assert (tmp_path / png).stat().st_size > 5000
 
