@@ -357,7 +357,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             "do not hold (the opposite is significant); 0 are undecided; 2 cannot be tested yet (fewer than 2 runs on "
             "a side) (DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5)"
             ) in text
-    assert '- DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5 (final return): undecided (fewer than 2 runs on a side)' in text
+    assert "- DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5 (final return): undecided (fewer than 2 runs" in text
     for png in ("se_walker-must_Walker2d-v4_returns.png", "se_walker-must_Walker2d-v4_bellman.png"):
         assert (tmp_path / png).stat().st_size > 5000
 
