@@ -822,6 +822,8 @@ def fmt(m, h, digits=0):
 
 def fmt_n(vals):
     """mean ± CI (n=N) of a list; fmt already says (n=1) where there is no CI."""
+    if len(vals) == 0:
+        return "(no finished run)"
     s = fmt(*mean_ci(vals))
     return s if "(n=" in s else f"{s} (n={len(vals)})"
 
@@ -1159,7 +1161,8 @@ def write_report(args, command, rewritten):
             for a, b, what, evidence in claims:
                 if what == "return":
                     ci = diff_ci(finals[a], finals[b])
-                    nums = (f"{a} {fmt(*mean_ci(finals[a]))} vs {b} {fmt(*mean_ci(finals[b]))}"
+                    nums = (f"{a} {fmt(*mean_ci(finals[a])) if finals[a] else '(no finished run)'} vs {b} "
+                            f"{fmt(*mean_ci(finals[b])) if finals[b] else '(no finished run)'}"
                             + (f", difference {num(ci[0])} [{num(ci[1])}, {num(ci[2])}]" if ci else ""))
                     late = diff_ci(lates[a], lates[b])
                     nums += (f". Over the last fifth of the run (each run's mean of its evaluations from step "

@@ -358,6 +358,9 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             "a side) (DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5)"
             ) in text
     assert "- DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5 (final return): undecided (fewer than 2 runs" in text
+    assert ("DouBel (H3) --lam 0.1 (no finished run) vs DouBel (H3) --lam 0.01 900 (n=1). Over the last fifth of "
+            "the run (each run's mean of its evaluations from step 80,000 on): undecided, DouBel (H3) --lam 0.1 (no "
+            "finished run) vs DouBel (H3) --lam 0.01 900 (n=1). Paper: App. A.3") in text
     for png in ("se_walker-must_Walker2d-v4_returns.png", "se_walker-must_Walker2d-v4_bellman.png"):
         assert (tmp_path / png).stat().st_size > 5000
 
