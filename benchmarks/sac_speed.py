@@ -22,7 +22,8 @@ The learning check (`--learning-check`) runs sac_doubel.py (--check-script) for 
 on Hopper-v4 and Walker2d-v4, seeds 1-3, fp32 and --bf16, ONE run at a time, one thread each; each finished run
 is kept as JSON in <check-dir>/speed_learning_check_raw/ (so the check resumes where it stopped), and the report
 <check-dir>/speed_learning_check.md + .png (final returns, Bellman-error curves) is rewritten after every run.
-The committed check is --check-dir benchmarks/results; the default, runs_benchmark, leaves it alone.
+The committed check is --check-dir benchmarks/results (from the repository root); the default, runs_benchmark,
+leaves it alone.
 
 Needs `pip install -r benchmarks/requirements-speed.txt` (stable-baselines3, a benchmark-only dependency).
 """
@@ -243,10 +244,11 @@ def learning_check(args):
         fail("--check-steps must be > 10000 (the scripts' --learning-starts), with at least one seed and env")
     check_raw = Path(args.check_dir) / "speed_learning_check_raw"
     try:
-        check_raw.mkdir(parents=True, exist_ok=True)
+        if not args.report_only:  # --report-only makes no folder
+            check_raw.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         fail(f"cannot write to --check-dir {args.check_dir}: {e.strerror}")
-    if not os.access(check_raw, os.W_OK):
+    if check_raw.exists() and not (os.access(check_raw, os.W_OK) and os.access(check_raw.parent, os.W_OK)):
         fail(f"cannot write to --check-dir {args.check_dir}")
     jobs = [(env_id, variant, seed) for seed in args.check_seeds for env_id in args.check_envs
             for variant in VARIANT_FLAGS]

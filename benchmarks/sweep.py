@@ -152,7 +152,7 @@ class Args:
     the top of benchmarks/sweep.py; the report it writes: benchmarks/results/sample_efficiency.md."""
 
     grid: tuple[str, ...] = ("walker-must",)
-    """named grid(s): walker-must, hopper-should, lam-sweep, paper, tiny; several run as one queue, in that order"""
+    """named grid: walker-must, hopper-should, lam-sweep, paper, tiny (several study grids: one queue, in order)"""
     variants: tuple[str, ...] = ()
     """run these variants (labels of the table at the top of this file) instead of the grid's"""
     envs: tuple[str, ...] = ()
@@ -675,14 +675,20 @@ def make_executor(args, local):
     return ex
 
 
+def check_scripts_committed(args, jobs):
+    """submitit: a job runs the script as it is when it starts, maybe hours later: it must be committed (or
+    --allow-dirty), checked for every grid before anything is submitted."""
+    for j in jobs:
+        state = script_state(j["script"])
+        if state != "ok" and not (args.allow_dirty and state != "missing"):
+            fail(f"{j['script']} is {state}; commit it first (or --allow-dirty)")
+
+
 def run_submitit(args, jobs, on_done):
     """slurm: submit every unfinished job as one array and return (the runs go on on the cluster; rerun with
     --only-report to read them). submitit-local: submit --workers jobs at a time and wait for each wave."""
     pending = [j for j in jobs if not job_done(j)]
-    for j in pending:
-        state = script_state(j["script"])
-        if state != "ok" and not (args.allow_dirty and state != "missing"):
-            fail(f"{j['script']} is {state}; commit it first (or --allow-dirty)")
+    check_scripts_committed(args, pending)
     # the job processes unpickle functions of benchmarks/common.py: put it on their path (sbatch and the local
     # executor pass the environment on)
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "benchmarks"), os.environ.get("PYTHONPATH"))
@@ -820,10 +826,15 @@ def fmt(m, h, digits=0):
     return f"{num(m, digits)} ± {num(h, digits)}" if np.isfinite(h) else f"{num(m, digits)} (n=1)"
 
 
-def fmt_n(vals):
-    """mean ± CI (n=N) of a list; fmt already says (n=1) where there is no CI."""
+def no_value(has_runs, thing):
+    """What an empty side of a claim lacks: a finished run, or `thing` in its finished runs."""
+    return f"(no {thing})" if has_runs else "(no finished run)"
+
+
+def fmt_n(vals, none="(no finished run)"):
+    """mean ± CI (n=N) of a list; fmt already says (n=1) where there is no CI; `none` for an empty list."""
     if len(vals) == 0:
-        return "(no finished run)"
+        return none
     s = fmt(*mean_ci(vals))
     return s if "(n=" in s else f"{s} (n={len(vals)})"
 
@@ -841,20 +852,23 @@ def late_bellman(scalars, frac=0.5):
 
 # (a, b, what, paper's evidence): the paper claims mean(a) > mean(b) for the quantity
 # Pairs whose order the paper reports. For the pairs in Table 2 the claimed direction is that of the paper's means for
-# the same environment (e.g. on Hopper its SAC beats its DouBel), and the evidence says where the paper's own two
-# 95% CIs overlap (that one does); the others hold for every environment.
+# the same environment (e.g. on Hopper its SAC beats its DouBel), and the evidence says where the paper's own
+# difference is not significant (on Ant, its SAC above its DouBel); the others hold for every environment.
 TABLE2_PAIRS = [("DouBel", "SAC (T10)"), ("DouBel", "SAC"), ("DouBel (NB)", "SAC"), ("SAC", "SAC (T10)")]
 OTHER_CLAIMS = [
     ("DouBel", "SAC + BC (T10)", "return", "App. A.2 / Fig. 7: the model losses do not stabilise FQE at a target "
      "update of 10 the way DouBel does"),
     ("SAC (T10)", "DouBel", "bellman", "Fig. 4 / Sec. 6.2: with the fast target the Bellman error of SAC (T10) blows "
      "up, DouBel's remains a lot more contained"),
-    # App. A.3 / Fig. 8 (the lam sweep): what its text says of the two ends against the lam of Sec. 6.2 (0.1); that
-    # 0.05, 0.1 and 0.2 "perform rather similarly" is no ordering, so it is not tested
-    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.01", "return", "App. A.3 / Fig. 8: with lam 0.01 DouBel \"shows "
-     "signs of instability\" (as lam goes to 0 it becomes SAC (T10))"),
-    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.5", "return", "App. A.3 / Fig. 8: with lam 0.5 and 1.0 \"learning "
-     "becomes slow\""),
+    # App. A.3 / Fig. 8 (the lam sweep) states one ordering ("0.05 slightly outperforming" 0.1) and describes the two
+    # ends in words, not as final returns; those two are our reading of it, tested on the final return like the rest
+    ("DouBel (H3) --lam 0.05", "DouBel (H3) --lam 0.1", "return", "App. A.3 / Fig. 8: \"the value of 0.05 slightly "
+     "outperforming the value of lambda = 0.1\" (0.05, 0.1 and 0.2 \"perform rather similarly\")"),
+    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.01", "return", "our reading of App. A.3 / Fig. 8, which states no "
+     "final-return ordering here: with lam 0.01 \"SAC shows signs of instability\" (as lam goes to 0 DouBel becomes "
+     "SAC (T10)); the sharp drops in return it names are on Ant-v4"),
+    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.5", "return", "our reading of App. A.3 / Fig. 8, which states no "
+     "final-return ordering here: with lam 0.5 and 1.0 \"learning becomes slow\" (no sharp drops)"),
 ]
 
 
@@ -868,8 +882,11 @@ def claims_for(env, labels):
             (ma, ha), (mb, hb) = ((float(x) for x in cell.split(" ± ")) for cell in (pa, pb))
             if ma < mb:
                 a, b, pa, pb = b, a, pb, pa
-            overlap = "; the paper's two 95% CIs overlap" if abs(ma - mb) <= ha + hb else ""
-            out.append((a, b, "return", f"Table 2 ({base}, 500K steps): {a} {pa} vs {b} {pb}{overlap}"))
+            # the paper's difference and its 95% half-width from the two CIs (normal approximation, 20 runs each)
+            d, h = abs(ma - mb), math.hypot(ha, hb)
+            weak = (f"; the paper's own difference, {num(d)} ± {num(h)} (from its two CIs), is not significant"
+                    if d <= h else "")
+            out.append((a, b, "return", f"Table 2 ({base}, 500K steps): {a} {pa} vs {b} {pb}{weak}"))
     return out + [c for c in OTHER_CLAIMS if c[0] in labels and c[1] in labels]
 
 
@@ -1007,8 +1024,8 @@ def summary_lines(env, labels, finals, verdicts, budget):
     out = [f"**In short** ({env}; finished runs per variant: {seeds})."]
     if verdicts:
         bellman = any("Bellman" in claim for claim, _ in verdicts)
-        out[0] += (f" Of the paper's {len(verdicts)} orderings between these variants, on the final return (Table 2's "
-                   "statistic)" + (" and the Bellman error" if bellman else "") + ": "
+        out[0] += (f" Of the paper's {len(verdicts)} orderings between these variants, on the final return"
+                   + (" (Table 2's statistic) and the Bellman error" if bellman else "") + ": "
                    + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()
                                if c or k != list(groups)[3]) + ".")
     paper_mean = {lab: float(table2_cell(env, lab).split()[0]) for lab in labels if table2_cell(env, lab) != "-"}
@@ -1158,16 +1175,19 @@ def write_report(args, command, rewritten):
                              if late_counts and np.median(late_counts) > 1 else
                              "here one evaluation per run, so mostly the final return again") + "):", ""]
             verdicts = []
+            has_runs = {lab: bool(runs.get((env, lab))) for lab in labels}
             for a, b, what, evidence in claims:
                 if what == "return":
                     ci = diff_ci(finals[a], finals[b])
-                    nums = (f"{a} {fmt(*mean_ci(finals[a])) if finals[a] else '(no finished run)'} vs {b} "
-                            f"{fmt(*mean_ci(finals[b])) if finals[b] else '(no finished run)'}"
+                    fa, fb = (fmt(*mean_ci(finals[v])) if finals[v] else no_value(has_runs[v], "evaluation")
+                              for v in (a, b))
+                    nums = (f"{a} {fa} vs {b} {fb}"
                             + (f", difference {num(ci[0])} [{num(ci[1])}, {num(ci[2])}]" if ci else ""))
                     late = diff_ci(lates[a], lates[b])
                     nums += (f". Over the last fifth of the run (each run's mean of its evaluations from step "
                              f"{0.8 * grid.total_timesteps:,.0f} on): {verdict(late).split(' (')[0]}, {a} "
-                             f"{fmt_n(lates[a])} vs {b} {fmt_n(lates[b])}"
+                             f"{fmt_n(lates[a], no_value(has_runs[a], 'evaluation in the last fifth'))} vs {b} "
+                             f"{fmt_n(lates[b], no_value(has_runs[b], 'evaluation in the last fifth'))}"
                              + (f", difference {num(late[0])} [{num(late[1])}, {num(late[2])}]" if late else ""))
                     lines.append(f"- {a} > {b} (final return): {verdict(ci)}. {nums}. Paper: {evidence}.")
                     verdicts.append((f"{a} > {b}", ci))
@@ -1397,9 +1417,20 @@ def gym_registry():
 
 def main():
     cli = tyro.cli(Args)
-    if len(cli.grid) != 1 and (is_custom_flags(cli) or cli.seeds or cli.only_report or not cli.grid):
-        fail("several grids (or none) take no --variants, --envs, --total-timesteps, --seeds or --only-report: "
-             "name one grid for those")
+    if not cli.grid:
+        fail("--grid needs at least one grid name (known: " + ", ".join(GRIDS) + ")")
+    cli = replace(cli, grid=tuple(dict.fromkeys(cli.grid)))  # a name given twice runs once
+    for one in cli.grid:
+        if one not in GRIDS:
+            fail(f"unknown grid '{one}' (known: {', '.join(GRIDS)})")
+    if len(cli.grid) > 1:  # one report page covers several grids only for the study's grids
+        if is_custom_flags(cli) or cli.seeds or cli.only_report:
+            fail("several grids take no --variants, --envs, --total-timesteps, --seeds or --only-report: name one "
+                 "grid for those")
+        others = [g for g in cli.grid if g not in STUDY_GRIDS]
+        if others:
+            fail(f"several grids run as one queue only for the study's grids ({', '.join(STUDY_GRIDS)}), whose "
+                 f"one page covers them all; run {', '.join(others)} on its own")
     per_grid = []  # (Args of one named grid, Grid, its jobs), in the order given
     for one in cli.grid:
         args = replace(cli, grid=one)
@@ -1467,6 +1498,7 @@ def main():
     if args.launcher == "local":  # one pool for all the grids: a core freed at the end of one starts the next
         n_done, n_failed, n_skipped = run_local(args, jobs, on_done)
     else:  # one job array (submitit folder) per grid
+        check_scripts_committed(args, [j for j in jobs if not job_done(j)])
         n_done = n_failed = n_skipped = 0
         for grid_args, _, grid_jobs in per_grid:
             counts = run_submitit(grid_args, grid_jobs, on_done)

@@ -211,5 +211,6 @@ def test_speed_learning_check_writes_where_it_is_told_and_by_default_not_over_th
     assert "| Hopper-v4 | fp32 | 1 |" in page and "| Hopper-v4 | bf16 | 1 |" in page and "| Walker2d-v4 |" not in page
     p = run_script("benchmarks/sac_speed.py", "--learning-check", "--report-only")  # the default folder: none yet
     assert p.returncode == 0 and "no learning-check runs yet" in p.stdout, p.stderr
+    assert not (tmp_path / "runs_benchmark").exists()  # and --report-only makes none
     assert load_module("sac_speed").Args().check_dir == "runs_benchmark"
     assert committed.read_text() == before

@@ -117,14 +117,21 @@ def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_stud
     assert "benchmarks/results" not in p.stdout
 
 
-def test_several_grids_are_one_queue_and_each_run_gets_its_own_grids_report(tmp_path, monkeypatch):
-    p = run_sweep("--grid", "tiny", "hopper-should", "--dry-run", "--raw-dir", tmp_path / "raw")
+def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_report(tmp_path, monkeypatch):
+    p = run_sweep("--grid", "hopper-should", "lam-sweep", "hopper-should", "--dry-run", "--raw-dir", tmp_path / "raw")
     assert p.returncode == 0, p.stderr
-    assert [line for line in p.stdout.splitlines() if line.startswith("#")] == [
-        "# grid tiny: 4 jobs (0 done), launcher local", "# grid hopper-should: 15 jobs (0 done), launcher local"]
-    for bad in (["--seeds", "1"], ["--total-timesteps", "2000"], ["--only-report"], ["--envs", "Ant-v4"]):
-        p = run_sweep("--grid", "tiny", "hopper-should", *bad, "--dry-run", "--raw-dir", tmp_path / "raw")
-        assert p.returncode == 2 and "several grids (or none) take no" in p.stderr, (bad, p.stderr)
+    assert [line for line in p.stdout.splitlines() if line.startswith("#")] == [  # a name given twice runs once
+        "# grid hopper-should: 15 jobs (0 done), launcher local", "# grid lam-sweep: 15 jobs (0 done), launcher local"]
+    for bad, message in ((["--seeds", "1"], "several grids take no"), (["--only-report"], "several grids take no"),
+                         (["--total-timesteps", "2000"], "several grids take no"),
+                         (["--envs", "Ant-v4"], "several grids take no"),
+                         (["tiny"], "only for the study's grids (walker-must, hopper-should, lam-sweep), whose one "
+                                    "page covers them all; run tiny on its own"),
+                         (["nope"], "unknown grid 'nope'")):
+        p = run_sweep("--grid", "hopper-should", "lam-sweep", *bad, "--dry-run", "--raw-dir", tmp_path / "raw")
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and message in p.stderr, (bad, p.stderr)
+    p = run_sweep("--grid", "--dry-run")
+    assert p.returncode == 2 and "--grid needs at least one grid name" in p.stderr, p.stderr
     calls, children = [], []
 
     def fake_run_local(args, jobs, on_done):  # what the local launcher is given, and one finished run of each grid
@@ -139,12 +146,21 @@ def test_several_grids_are_one_queue_and_each_run_gets_its_own_grids_report(tmp_
 
     monkeypatch.setattr(sweep, "run_local", fake_run_local)
     monkeypatch.setattr(sweep.subprocess, "run", fake_run)
-    monkeypatch.setattr(sys, "argv", ["sweep.py", "--grid", "tiny", "hopper-should", "--workers", "2", "--raw-dir",
-                                      str(tmp_path / "raw"), "--out-md", str(tmp_path / "se.md"), "--allow-dirty"])
+    monkeypatch.setattr(sys, "argv", ["sweep.py", "--grid", "hopper-should", "lam-sweep", "--workers", "2",
+                                      "--raw-dir", str(tmp_path / "raw"), "--out-md", str(tmp_path / "se.md")])
     assert sweep.main() == 0
-    assert calls == [(2, ["tiny"] * 4 + ["hopper-should"] * 15)]  # one pool: a freed core starts the next grid
-    assert [c[2:5] for c in children] == [["--grid", "tiny", "--only-report"],
-                                          ["--grid", "hopper-should", "--only-report"]]
+    assert calls == [(2, ["hopper-should"] * 15 + ["lam-sweep"] * 15)]  # one pool: a freed core starts the next grid
+    assert [c[2:5] for c in children] == [["--grid", "hopper-should", "--only-report"],
+                                          ["--grid", "lam-sweep", "--only-report"]]
+    # submitit: the second grid's uncommitted script stops the runner before the first grid's array is submitted
+    submitted = []
+    monkeypatch.setattr(sweep, "script_state", lambda script: "uncommitted" if script == "sac_bc.py" else "ok")
+    monkeypatch.setattr(sweep, "make_executor", lambda *a: submitted.append(a))
+    monkeypatch.setattr(sys, "argv", ["sweep.py", "--grid", "hopper-should", "walker-must", "--launcher",
+                                      "submitit-local", "--raw-dir", str(tmp_path / "raw2")])
+    with pytest.raises(SystemExit) as e:
+        sweep.main()
+    assert e.value.code == 2 and submitted == []
 
 
 def test_a_folder_holding_another_command_stops_the_runner(tmp_path):
@@ -352,27 +368,35 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     # a grid whose variants the paper orders nowhere (the lam sweep) gets no "0 orderings" sentence
     assert "**In short** (Walker2d-v4; finished runs per variant: DouBel (H3) --lam 0.01 1, " in text
     assert "Of the paper's 0" not in text
-    # ... but App. A.3's two ends against lam 0.1, on the return only, untestable with one run of lam 0.01
-    assert ("Of the paper's 2 orderings between these variants, on the final return (Table 2's statistic): 0 hold; 0 "
-            "do not hold (the opposite is significant); 0 are undecided; 2 cannot be tested yet (fewer than 2 runs on "
-            "a side) (DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5)"
-            ) in text
+    # ... but App. A.3's 0.05 > 0.1 and our reading of its two ends, on the return only, untestable with one run
+    assert ("Of the paper's 3 orderings between these variants, on the final return: 0 hold; 0 do not hold (the "
+            "opposite is significant); 0 are undecided; 3 cannot be tested yet (fewer than 2 runs on a side) (DouBel "
+            "(H3) --lam 0.05 > DouBel (H3) --lam 0.1, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, DouBel (H3) "
+            "--lam 0.1 > DouBel (H3) --lam 0.5)") in text
+    assert "Paper: our reading of App. A.3 / Fig. 8, which states no final-return ordering here: with lam 0.01" in text
     assert "- DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5 (final return): undecided (fewer than 2 runs" in text
     assert ("DouBel (H3) --lam 0.1 (no finished run) vs DouBel (H3) --lam 0.01 900 (n=1). Over the last fifth of "
             "the run (each run's mean of its evaluations from step 80,000 on): undecided, DouBel (H3) --lam 0.1 (no "
-            "finished run) vs DouBel (H3) --lam 0.01 900 (n=1). Paper: App. A.3") in text
+            "finished run) vs DouBel (H3) --lam 0.01 900 (n=1). Paper: our reading of App. A.3") in text
     for png in ("se_walker-must_Walker2d-v4_returns.png", "se_walker-must_Walker2d-v4_bellman.png"):
         assert (tmp_path / png).stat().st_size > 5000
 
 
-def test_a_claimed_ordering_says_where_the_papers_own_cis_overlap():
-    labels = ("SAC", "SAC (T10)", "DouBel")
-    claims = {(a, b): ev for a, b, what, ev in sweep.claims_for("Hopper-v4", labels) if what == "return"}
-    # Hopper's Table 2: SAC 2778 ± 248 > DouBel 2387 ± 300 (391 apart, CIs 548 wide together: they overlap);
-    # DouBel 2387 ± 300 > SAC (T10) 1676 ± 400 (711 apart, 700 together: they do not)
-    assert set(claims) == {("SAC", "DouBel"), ("DouBel", "SAC (T10)"), ("SAC", "SAC (T10)")}
-    assert claims["SAC", "DouBel"].endswith("SAC 2778 ± 248 vs DouBel 2387 ± 300; the paper's two 95% CIs overlap")
-    assert "overlap" not in claims["DouBel", "SAC (T10)"] and "overlap" not in claims["SAC", "SAC (T10)"]
+def test_a_claimed_ordering_says_where_the_papers_own_difference_is_not_significant():
+    def returns(env):
+        labels = ("SAC", "SAC (T10)", "DouBel", "DouBel (NB)")
+        return {(a, b): ev for a, b, what, ev in sweep.claims_for(env, labels) if what == "return"}
+
+    # Ant: SAC 3323 ± 334 > DouBel 2978 ± 408: 345 apart, half-width hypot(334, 408) = 527: not significant
+    ant = returns("Ant-v4")
+    assert ant["SAC", "DouBel"].endswith("SAC 3323 ± 334 vs DouBel 2978 ± 408; the paper's own difference, 345 ± 527 "
+                                         "(from its two CIs), is not significant")
+    assert "significant" not in ant["SAC", "SAC (T10)"]  # 3521 apart
+    # Hopper: SAC 2778 ± 248 > DouBel 2387 ± 300: 391 apart, hypot(248, 300) = 389: just significant (the two CIs
+    # overlap, a stricter test); every Hopper pair is
+    hopper = returns("Hopper-v4")
+    assert set(hopper) == {("SAC", "DouBel"), ("DouBel", "SAC (T10)"), ("SAC", "DouBel (NB)"), ("SAC", "SAC (T10)")}
+    assert not any("significant" in ev for ev in hopper.values())
 
 
 FAKE_SCRIPT = """
