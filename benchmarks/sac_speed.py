@@ -230,6 +230,11 @@ def busy_processes(limit=6):
 VARIANT_FLAGS = {"fp32": [], "bf16": ["--bf16"]}
 
 
+def check_paths(args):
+    """(folder of the learning check's runs, its report) under --check-dir."""
+    return Path(args.check_dir) / "speed_learning_check_raw", Path(args.check_dir) / "speed_learning_check.md"
+
+
 def learning_check(args):
     """Run the missing learning-check runs one at a time, rewriting the report after each."""
     import hashlib
@@ -242,7 +247,7 @@ def learning_check(args):
         fail(f"{script} does not exist")
     if args.check_steps <= 10_000 or not args.check_seeds or not args.check_envs:
         fail("--check-steps must be > 10000 (the scripts' --learning-starts), with at least one seed and env")
-    check_raw = Path(args.check_dir) / "speed_learning_check_raw"
+    check_raw, _ = check_paths(args)
     try:
         if not args.report_only:  # --report-only makes no folder
             check_raw.mkdir(parents=True, exist_ok=True)
@@ -289,8 +294,8 @@ def learning_check_report(args):
     import matplotlib.pyplot as plt
     import numpy as np
 
-    check_md = Path(args.check_dir) / "speed_learning_check.md"
-    runs = [json.loads(p.read_text()) for p in sorted((check_md.parent / "speed_learning_check_raw").glob("*.json"))]
+    check_raw, check_md = check_paths(args)
+    runs = [json.loads(p.read_text()) for p in sorted(check_raw.glob("*.json"))]
     if not runs:
         print("no learning-check runs yet")
         return

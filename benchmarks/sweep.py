@@ -687,8 +687,7 @@ def check_scripts_committed(args, jobs):
 def run_submitit(args, jobs, on_done):
     """slurm: submit every unfinished job as one array and return (the runs go on on the cluster; rerun with
     --only-report to read them). submitit-local: submit --workers jobs at a time and wait for each wave."""
-    pending = [j for j in jobs if not job_done(j)]
-    check_scripts_committed(args, pending)
+    pending = [j for j in jobs if not job_done(j)]  # their scripts were checked by main, for every grid
     # the job processes unpickle functions of benchmarks/common.py: put it on their path (sbatch and the local
     # executor pass the environment on)
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "benchmarks"), os.environ.get("PYTHONPATH"))
@@ -1339,8 +1338,7 @@ def commit_run(args, job):
 
 
 def check_args(args):
-    if args.grid not in GRIDS:
-        fail(f"unknown grid '{args.grid}' (known: {', '.join(GRIDS)})")
+    """The flags of one named grid (main has checked the names)."""
     if args.launcher not in ("local", "submitit-local", "slurm"):
         fail(f"unknown launcher '{args.launcher}' (local, submitit-local or slurm)")
     if args.workers < 1:
