@@ -48,7 +48,7 @@ class Args:
     capture_video: bool = False
     """record the first episode of each evaluation as an MP4 in runs/<run_name>/videos/"""
     checkpoint_every: int = 50_000
-    """write runs/<run_name>/checkpoint.pt every N environment steps, at the end and on SIGTERM/SIGINT (0: never)"""
+    """write runs/<run_name>/checkpoint.pt every N env steps, at the end and on SIGINT/SIGTERM/SIGUSR2 (0: never)"""
     resume: str | None = None
     """continue the run in this folder (runs/<run_name>) from its checkpoint.pt, exactly, with its stored flags"""
     env_id: str = "MinAtar/Breakout-v1"
@@ -244,7 +244,7 @@ def evaluate(q_network, env, episodes, device):
 # --- machinery: guards, run folder, flags in TensorBoard, divergence, checkpoint and exact resume ---------------------
 # Identical in sac.py, sac_doubel.py, sac_doubel_nb.py, dqn.py and dqn_doubel.py; the algorithm does not depend on it.
 
-DIVERGED = 3  # exit code of a run whose values stopped being finite (2: bad input; 130/143: SIGINT/SIGTERM)
+DIVERGED = 3  # exit code of a run whose values stopped being finite (2: bad input; 130/140/143: SIGINT/SIGUSR2/SIGTERM)
 BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones")
 NOTED = set()
 
@@ -563,10 +563,12 @@ if __name__ == "__main__":
             save_atomic({"script": os.path.basename(__file__), "args": vars(args),
                          **{k: nets[k].state_dict() for k in model_keys}}, f"{run_dir}/model.pt")
 
-    # SIGTERM (a cluster's preemption) or SIGINT: finish the step, save, exit 143 / 130; a second one exits at once
+    # SIGTERM (a cluster's preemption), SIGUSR2 (SLURM's warning before the time limit, as submitit asks for it) or
+    # SIGINT: finish the step, save, exit 128 + the signal (143 / 140 / 130). Only a second Ctrl-C exits at once: a
+    # repeated SIGTERM or SIGUSR2 (a scheduler or a process group signals every process) must not cut the save short
     stop = []
-    on_signal = lambda signum, _: sys.exit(128 + signum) if stop else stop.append(signum)
-    handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    on_signal = lambda signum, _: stop.append(signum) if not stop else signum == signal.SIGINT and sys.exit(130)
+    handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)}
     writer = SummaryWriter(run_dir, flush_secs=10, purge_step=start_step + 1 if ckpt is not None else None)
     if ckpt is None:
         log_flags(writer, args)
@@ -642,5 +644,5 @@ if __name__ == "__main__":
         writer.close()
         env.close()
         eval_env.close()
-        for s, handler in handlers.items():
-            signal.signal(s, handler)
+        for s, handler in handlers.items():  # a stopping run ignores a repeated SIGTERM / SIGUSR2 until it has exited
+            signal.signal(s, signal.SIG_IGN if stop and s != signal.SIGINT else handler)

@@ -4,6 +4,8 @@ Benchmarks are not tutorials, so unlike the training scripts they share this mod
 `from common import read_scalars, provenance, fail` (run them as `python benchmarks/<name>.py`).
 """
 
+import contextlib
+import io
 import os
 import platform
 import subprocess
@@ -23,6 +25,30 @@ def fail(message, code=2):
     """Bad input or a failed benchmark: one line on stderr, then exit (2 = bad input, before any work)."""
     print(f"{os.path.basename(sys.argv[0])}: error: {message}", file=sys.stderr)
     sys.exit(code)
+
+
+def parse_flags(cls):
+    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box); the
+    training scripts' own parse_flags, which a benchmark may not import."""
+    import tyro
+
+    if any(a in ("-h", "--help") for a in sys.argv[1:]):
+        return tyro.cli(cls)
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            flags = tyro.cli(cls)
+    except SystemExit as e:
+        if not e.code:
+            raise
+        rows = [line.strip(" │╭╮╰╯─|+") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
+        rule = [not row.strip("-") for row in rows]  # empty, or the box's ASCII rule
+        text = [i for i, r in enumerate(rule) if not r]  # title, message lines (wrapped), helptext lines
+        start = text[1] if len(text) > 1 else len(rows)
+        end = next((i for i in range(start, len(rows)) if rule[i]), len(rows))  # the message ends at a rule
+        fail(f"{' '.join(rows[start:end]) or 'cannot parse the command line'} (see --help)")
+    sys.stderr.write(captured.getvalue())
+    return flags
 
 
 def read_scalars(run_dir):

@@ -19,10 +19,9 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, fail, provenance  # noqa: E402
+from common import ROOT, fail, parse_flags, provenance  # noqa: E402
 
 sys.path.insert(0, str(ROOT))
 import sac_doubel  # noqa: E402  (the script's own critic and loss)
@@ -123,4 +122,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_flags(Args))

@@ -27,10 +27,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CLOCKED, ROOT, fail, provenance, run_checked, shown_dir  # noqa: E402
+from common import CLOCKED, ROOT, fail, parse_flags, provenance, run_checked, shown_dir  # noqa: E402
 
 SB3 = "stable-baselines3 DQN"
 OURS = ("dqn.py", "dqn_doubel.py")
@@ -243,4 +241,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_flags(Args))

@@ -29,12 +29,11 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tyro
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, fail, git_commit, machine  # noqa: E402
+from common import ROOT, fail, git_commit, machine, parse_flags  # noqa: E402
 
 TORCH_PIN = "torch==2.13.0"
 
@@ -128,7 +127,7 @@ def mb(n):
 
 
 def main():
-    args = tyro.cli(Args)
+    args = parse_flags(Args)
     req = ROOT / "requirements.txt"
     if platform.system() != "Linux" or platform.machine() != "x86_64":
         fail(f"measures the Linux x86-64 install (PyPI's CUDA torch); this is {platform.system()} {platform.machine()}")

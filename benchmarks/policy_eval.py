@@ -26,10 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, fail, git_commit, machine  # noqa: E402
+from common import ROOT, fail, git_commit, machine, parse_flags  # noqa: E402
 
 ALL_DATASETS = (
     "Hopper.1", "Walker2d.1", "HalfCheetah.1", "Ant.1",
@@ -572,7 +571,7 @@ def _rliable_version():
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = parse_flags(Args)
     command = "python benchmarks/policy_eval.py " + " ".join(sys.argv[1:])
     check_args(args)
     for d in args.datasets:

@@ -29,10 +29,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, fail, provenance  # noqa: E402
+from common import ROOT, fail, parse_flags, provenance  # noqa: E402
 
 SCRIPTS = ("sac.py", "sac_doubel.py", "sac_doubel_nb.py")
 PHASES = ("env step", "action sampling", "buffer add", "buffer sample", "critic step", "actor step",
@@ -358,4 +356,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_flags(Args))

@@ -23,10 +23,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-import tyro  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, fail, provenance, read_scalars  # noqa: E402
+from common import ROOT, fail, parse_flags, provenance, read_scalars  # noqa: E402
 
 VARIANTS = {"SAC": ["sac.py"], "SAC (T10)": ["sac.py", "--target-every", "10"], "DouBel": ["sac_doubel.py"],
             "DouBel (NB)": ["sac_doubel_nb.py"]}
@@ -165,4 +164,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_flags(Args))

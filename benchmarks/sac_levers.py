@@ -28,10 +28,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, fail, provenance  # noqa: E402
+from common import ROOT, fail, parse_flags, provenance  # noqa: E402
 
 VARIANTS = ("eager", "compile", "compile (whole update)", "bf16", "bf16 + compile")
 
@@ -211,4 +209,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_flags(Args))

@@ -38,10 +38,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CLOCKED, ROOT, fail, provenance, run_checked, shown_dir  # noqa: E402
+from common import CLOCKED, ROOT, fail, parse_flags, provenance, run_checked, shown_dir  # noqa: E402
 
 SB3 = "stable-baselines3 SAC"
 OURS = ("sac.py", "sac_doubel.py", "sac_doubel_nb.py")
@@ -429,4 +427,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_flags(Args))

@@ -20,10 +20,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CLOCKED, ROOT, fail, provenance, run_checked  # noqa: E402
+from common import CLOCKED, ROOT, fail, parse_flags, provenance, run_checked  # noqa: E402
 
 SMOKE_FLAGS = "--total-timesteps 3000 --learning-starts 1000 --eval-every 1000 --threads 1"
 SMOKE = (
@@ -111,4 +109,4 @@ def main(args):
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(parse_flags(Args))

@@ -7,15 +7,19 @@ OMP_NUM_THREADS=1, started in its own job folder `<raw-dir>/<grid>/<variant>/<en
 - an interrupted one restarts from its checkpoint when the script supports it (its `--help` mentions `--resume`
   and the folder holds `runs/*/checkpoint.pt`: `python <script> --resume runs/<run> <same flags>`), else from
   scratch (the half run's folder is deleted first);
-- a failed one (exit code != 0) leaves `failed.json` (command, exit code, last 20 lines of stderr) and is tried
-  again, from scratch, by the next invocation; the runner exits 1 at the end when any run failed.
+- a script stopped by a signal, by the runner or from outside it (a scheduler's SIGTERM or SIGUSR2, a `kill`, a
+  Ctrl-C: exit code 128 + the signal, or killed by it), is interrupted, never failed: its checkpoint stays and the
+  next invocation resumes it;
+- a failed one (any other exit code but 0 and 3, diverged) leaves `failed.json` (command, exit code, last 20 lines
+  of stderr) and is tried again, from scratch, by the next invocation; the runner exits 1 at the end when any run
+  failed or was stopped from outside.
 `result.json` holds the exact command(s) of every attempt, the commit and the script's git blob, the machine, the
 wall time, the exit code, the start and end dates and whether the run was resumed.
 
 Launchers: `local` (default) runs --workers subprocesses at a time on this machine; `slurm` submits the grid as a
-job array through submitit (requeued on preemption or time-out: the job sends SIGTERM to its script, which writes
-its checkpoint, and the requeued job resumes it); `submitit-local` is the same submitit code path on this machine
-(submitit's LocalExecutor), which is how CI tests the cluster path.
+job array through submitit (requeued on preemption or time-out: SLURM's SIGUSR2 reaches the job and its script,
+which writes its checkpoint and exits; the job waits for that and the requeued job resumes it); `submitit-local` is
+the same submitit code path on this machine (submitit's LocalExecutor), which is how CI tests the cluster path.
 
 After each finished run (and with --only-report) the report is rewritten from the runs' TensorBoard logs:
 benchmarks/results/sample_efficiency.md and its PNGs (final deterministic evaluation return per variant, mean and
@@ -29,9 +33,12 @@ extended with STUDY_FLAGS (`--raw-dir benchmarks/results/sweep_raw --out-md benc
         --raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/sample_efficiency.md --commit
                                                     # the whole study on this machine, one queue, resumable
     python benchmarks/sweep.py --grid paper --dry-run                        # the full Table 2 grid: 700 jobs
-    python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition cpu --timeout-min 1440
+    python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition cpu --timeout-min 1440 \
+        --slurm-extra account=myproj --slurm-setup 'module load gcc' --dry-run     # what sbatch gets
     python benchmarks/sweep.py --variants SAC DouBel --envs Hopper-v4 --seeds 1 2 3 --total-timesteps 50000 \
         --workers 2                                                          # your own grid, in runs_benchmark/
+    python benchmarks/sweep.py --variants DouBel --envs Hopper-v4 --overrides lam=0.05 lam=0.2 \
+        --flags checkpoint-every=10000                                       # script flags: one job per override
     python benchmarks/sweep.py --grid walker-must --only-report --raw-dir benchmarks/results/sweep_raw \
         --out-md benchmarks/results/sample_efficiency.md                    # rewrite the report from disk
 
@@ -57,11 +64,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import tyro
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from common import fail, provenance, read_scalars  # noqa: E402
+from common import fail, parse_flags, provenance, read_scalars  # noqa: E402
 
 # ---------------------------------------------------------------------------------------------------------------
 # Variants and grids
@@ -163,6 +169,10 @@ class Args:
     """runs at a time (local and submitit-local launchers), one thread each"""
     seeds: tuple[int, ...] = ()
     """run only these seeds of the grid (empty: all of them)"""
+    overrides: tuple[str, ...] = ()
+    """script flags crossed with every variant, one job each: lam=0.05 lam=0.2 (several in one: lam=0.2,tau=0.01)"""
+    flags: str = ""
+    """script flags added to every run: checkpoint-every=10000,learning-starts=5000 (a bare name: a switch)"""
     launcher: str = "local"
     """local (a subprocess pool here), submitit-local (submitit's LocalExecutor here) or slurm (submitit)"""
     raw_dir: str = "runs_benchmark/sweep_raw"
@@ -195,6 +205,10 @@ class Args:
     """slurm / submitit-local: requeues after time-outs before a job is given up (preemptions do not count)"""
     submitit_dir: str = "runs/submitit"
     """submitit's own folder (pickled jobs, per-job stdout and stderr logs)"""
+    slurm_extra: tuple[str, ...] = ()
+    """slurm: more sbatch options, KEY=VALUE each (e.g. account=myproj qos=normal), submitit's additional parameters"""
+    slurm_setup: tuple[str, ...] = ()
+    """slurm: shell lines each job runs before its script (e.g. 'module load python/3.11'), submitit's slurm_setup"""
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -208,32 +222,41 @@ def slug(text):
 
 
 def is_custom(args):
-    """Whether the flags make a grid of their own (other variants, environments or budget than the named grid)."""
+    """Whether the flags make a grid of their own (other variants, environments, script flags or budget than the
+    named grid)."""
     base = GRIDS[args.grid]
-    return bool(args.variants or args.envs) or args.total_timesteps not in (0, base.total_timesteps)
+    own = args.variants or args.envs or args.overrides or args.flags
+    return bool(own) or args.total_timesteps not in (0, base.total_timesteps)
 
 
 def is_custom_flags(args):
     """Whether any flag that makes a grid of its own is given (before the grid is known)."""
-    return bool(args.variants or args.envs or args.total_timesteps)
+    return bool(args.variants or args.envs or args.total_timesteps or args.overrides or args.flags)
 
 
 def selected_grid(args):
     """(folder name, Grid, the --grid ... flags that rebuild it): the named grid, or one of the flags' own.
 
-    Own variants or environments make `custom-<N>steps` (the named grid's per-variant overrides and common flags are
-    dropped: they belong to its variants); another budget alone makes `<grid>-<N>steps`. --seeds picks seeds of a
-    named grid, and sets the seeds of an own grid."""
+    Own variants, environments or script flags make `custom-<N>steps`: own variants or environments drop the named
+    grid's overrides and common flags (they belong to its variants), --overrides replaces its overrides and --flags
+    adds to its common flags; another budget alone makes `<grid>-<N>steps`. --seeds picks seeds of a named grid,
+    and sets the seeds of an own grid."""
     base = GRIDS[args.grid]
     if not is_custom(args):
         return args.grid, base, f"--grid {args.grid}"
-    own = bool(args.variants or args.envs)
+    own = bool(args.variants or args.envs or args.overrides or args.flags)
+    own_variants = bool(args.variants or args.envs)
+    overrides = (tuple(script_flags(o) for o in args.overrides) if args.overrides
+                 else ((),) if own_variants else base.overrides)
+    common = (() if own_variants else base.common_flags) + script_flags(args.flags)
     grid = replace(base, variants=args.variants or base.variants, envs=args.envs or base.envs,
                    seeds=args.seeds or base.seeds, total_timesteps=args.total_timesteps or base.total_timesteps,
-                   **({"overrides": ((),), "common_flags": ()} if own else {}))
+                   overrides=overrides, common_flags=common, note="")  # the note is about the named grid's runs
     flags = [f"--grid {args.grid}"]
-    flags += ["--variants " + " ".join(f"'{v}'" if " " in v else v for v in args.variants)] if args.variants else []
+    flags += ["--variants " + " ".join(shlex.quote(v) for v in args.variants)] if args.variants else []
     flags += ["--envs " + " ".join(args.envs)] if args.envs else []
+    flags += ["--overrides " + " ".join(args.overrides)] if args.overrides else []
+    flags += [f"--flags {args.flags}"] if args.flags else []
     flags += ["--seeds " + " ".join(map(str, grid.seeds)), f"--total-timesteps {grid.total_timesteps}"]
     name = f"custom-{grid.total_timesteps}steps" if own else f"{args.grid}-{grid.total_timesteps}steps"
     return name, grid, " ".join(flags)
@@ -279,6 +302,10 @@ def list_jobs(grid_name, grid, raw_dir, seeds=()):
 # The training scripts' exit code for a run whose values stopped being finite: the run is over, and that is its
 # result (SAC (T10) blowing up is what the paper reports), so it is recorded as finished, with "diverged": true.
 DIVERGED = 3
+# A script stopped by a signal: it exits 128 + the signal after writing its checkpoint (SIGINT, SIGTERM, SIGUSR2:
+# the training scripts' stop signals), or a signal killed it (its last periodic checkpoint stays).
+STOPPED = {128 + s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)} | {
+    -s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2, signal.SIGKILL)}
 
 
 def job_done(job):
@@ -309,15 +336,50 @@ def script_identity(script):
 _HELP_CACHE = {}
 
 
-def supports_resume(script):
-    """The script's --help mentions --resume (cached per file version)."""
+def script_help(script):
+    """The script's --help text (cached per file version)."""
     path = ROOT / script
     key = (script, path.stat().st_mtime_ns)
     if key not in _HELP_CACHE:
         p = subprocess.run([sys.executable, str(path), "--help"], capture_output=True, text=True,
                            env=child_env(), timeout=300)
-        _HELP_CACHE[key] = "--resume" in p.stdout
+        _HELP_CACHE[key] = p.stdout
     return _HELP_CACHE[key]
+
+
+def supports_resume(script):
+    """The script's --help mentions --resume."""
+    return "--resume" in script_help(script)
+
+
+RUNNER_SET = ("--env-id", "--seed", "--total-timesteps", "--threads", "--resume")  # the runner sets these itself
+
+
+def script_flags(text):
+    """'lam=0.2,save-model' -> ('--lam', '0.2', '--save-model')."""
+    out = []
+    for item in filter(None, text.split(",")):
+        name, eq, value = item.partition("=")
+        out += [f"--{name}", value] if eq else [f"--{name}"]
+    return tuple(out)
+
+
+def check_script_flags(args):
+    """--overrides and --flags: NAME=VALUE items, not a flag the runner sets, and every name a flag of every script
+    of the grid (its --help); the values are checked by the scripts, which stop with one line and exit 2."""
+    for text in (*args.overrides, args.flags):
+        bad = [i for i in text.split(",") if not re.fullmatch(r"[a-z][a-z0-9-]*(=[^\s=]+)?", i)]
+        if bad or not text.strip(","):
+            fail(f"script flags are NAME=VALUE items joined by commas (lam=0.2,tau=0.01), got '{text}'")
+        names = [t for t in script_flags(text) if t.startswith("--")]
+        taken = [n for n in names if n in RUNNER_SET]
+        if taken:
+            fail(f"{' '.join(taken)} in '{text}': the runner sets it (use --envs, --seeds, --total-timesteps)")
+        for variant in args.variants or GRIDS[args.grid].variants:
+            script = VARIANTS[variant][0]
+            unknown = [n for n in names if not re.search(rf"{re.escape(n)}\b", script_help(script))]
+            if unknown:
+                fail(f"{script} has no flag {' '.join(unknown)} (from '{text}'; see python {script} --help)")
 
 
 def child_env():
@@ -385,7 +447,8 @@ class Attempt:
         self.job = job
         self.folder = Path(job["folder"])
         self.proc = None
-        self.stopping = False
+        self.stopping = False  # the runner stops the script
+        self.outcome = None
 
     def start(self):
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -414,13 +477,18 @@ class Attempt:
         return True
 
     def finish(self, rc):
-        """The child exited with rc: record it. Returns 'done', 'failed' or 'interrupted'."""
+        """The child exited with rc: record it (once). Returns 'done', 'failed' or 'interrupted'."""
+        if self.outcome is None:
+            self.outcome = self._finish(rc)
+        return self.outcome
+
+    def _finish(self, rc):
         self.stdout.close()
         self.stderr.close()
         wall = time.time() - self.t0
         self.record.update(rc=rc, end=time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), wall_s=round(wall, 1))
         write_json(self.folder / "attempts.json", self.attempts)
-        if self.stopping:
+        if self.stopping or rc in STOPPED:  # by the runner, or from outside: resumable, not failed
             self.release()
             return "interrupted"
         lines = tail(self.folder / "stderr.log")
@@ -516,8 +584,11 @@ def report_line(job, outcome, attempt):
         print(f"FAILED {where}: rc {attempt.record['rc']}; last lines of its stderr:", flush=True)
         for line in tail(attempt.folder / "stderr.log"):
             print(f"    {line}", flush=True)
-    else:
+    elif attempt.stopping:
         print(f"stopped {where} (interrupted; the next invocation resumes it)", flush=True)
+    else:
+        print(f"stopped {where} by a signal from outside the runner (rc {attempt.record['rc']}); not failed: the "
+              "next invocation resumes it", flush=True)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -530,14 +601,15 @@ class Stop(Exception):
 
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+INTERRUPT_WAIT_S = 120  # submitit: how long a job whose script a signal stopped waits for its own requeue signal
 
 
 def run_local(args, jobs, on_done):
     """--workers scripts at a time, in the jobs' order; jobs whose script is not ready (missing or uncommitted) are
     passed over and tried again each time a slot frees (waiting up to --wait-scripts-min when nothing else is left).
-    Returns (finished, failed, skipped) counts."""
+    Returns (finished, failed, skipped, stopped from outside) counts."""
     pending = [j for j in jobs if not job_done(j)]
-    running, n_done, n_failed = [], 0, 0
+    running, n_done, n_failed, n_stopped = [], 0, 0, 0
 
     def stop(signum, frame):
         raise Stop(signum)
@@ -595,6 +667,7 @@ def run_local(args, jobs, on_done):
                 report_line(attempt.job, outcome, attempt)
                 n_done += outcome == "done"
                 n_failed += outcome == "failed"
+                n_stopped += outcome == "interrupted"  # a signal from outside the runner stopped the script
                 if outcome == "done":
                     on_done(attempt.job)
     except Stop as e:
@@ -608,7 +681,7 @@ def run_local(args, jobs, on_done):
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    return n_done, n_failed, len(pending)
+    return n_done, n_failed, len(pending), n_stopped
 
 
 class SweepJob:
@@ -631,20 +704,30 @@ class SweepJob:
         while rc is None:
             time.sleep(1.0)
             rc = attempt.proc.poll()
-        outcome = attempt.finish(rc)
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGUSR2})  # submitit's checkpoint() comes after the record
+        try:
+            outcome = attempt.finish(rc)
+            self.attempt = None
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGUSR2})
         report_line(job, outcome, attempt)
         if outcome == "failed":
             raise RuntimeError(f"{job['variant']} {job['env']} seed {job['seed']}: rc {rc}; see "
                                f"{job['folder']}/failed.json")
+        if outcome == "interrupted":  # SLURM signals every process of the job: give submitit's handler its turn
+            time.sleep(INTERRUPT_WAIT_S)  # (it requeues the job and exits); else a resubmission resumes the run
+            raise RuntimeError(f"{job['variant']} {job['env']} seed {job['seed']}: stopped by a signal (rc {rc}) "
+                               "from outside the runner; not failed: its checkpoint stays, a resubmission resumes it")
         return outcome
 
     def checkpoint(self, job):
         import submitit
 
-        if self.attempt is not None and self.attempt.proc is not None:
-            rc = self.attempt.terminate(grace_s=60)
-            self.attempt.finish(rc if rc is not None else -15)
-        self.attempt = None
+        attempt, self.attempt = self.attempt, None
+        if attempt is not None and attempt.proc is not None:
+            # the script got the same SIGUSR2 and is saving (the runner's SIGTERM is then ignored), or it is told now
+            rc = attempt.terminate(grace_s=600) if attempt.proc.returncode is None else attempt.proc.returncode
+            attempt.finish(rc if rc is not None else -15)
         return submitit.helpers.DelayedSubmission(self, job)
 
     def __getstate__(self):  # the running script's handle stays with the process that started it
@@ -655,6 +738,34 @@ def submitit_job_class():
     import submitit
 
     return type("CheckpointableSweepJob", (SweepJob, submitit.helpers.Checkpointable), {})
+
+
+OWN_SBATCH = {"partition": "--slurm-partition", "time": "--timeout-min", "cpus-per-task": "--cpus-per-task",
+              "mem": "--mem-gb", "array": "--array-parallelism", "signal": "submitit's USR2, which the scripts save on",
+              "job-name": "sweep-<grid>, which the resubmission check looks for"}
+
+
+def slurm_summary(args, n_jobs):
+    """What --launcher slurm submits, in sbatch's words (the --dry-run header)."""
+    extra = "".join(f" --{kv.split('=', 1)[0].replace('_', '-')}={kv.split('=', 1)[1]}" for kv in args.slurm_extra)
+    setup = f"; before the script each job runs: {'; '.join(args.slurm_setup)}" if args.slurm_setup else ""
+    return (f"# slurm: one job array of {n_jobs} jobs through submitit, sbatch --job-name=sweep-{args.grid} "
+            f"--partition={args.slurm_partition or '(the cluster default)'} --time={args.timeout_min} "
+            f"--cpus-per-task={args.cpus_per_task} --mem={args.mem_gb:g}GB --array=...%{args.array_parallelism} "
+            f"--signal=USR2@90{extra}{setup}. On USR2, 90 s before the time limit, each script writes its "
+            f"checkpoint and the job is requeued (up to {args.max_requeues} times) and resumes; a preempted script "
+            f"(SIGTERM) writes its checkpoint too, and the requeued or resubmitted job resumes it. "
+            f"Each job runs {sys.executable} on {ROOT}: the compute nodes need the same paths; the runs "
+            f"and their checkpoints go under {Path(args.raw_dir).resolve()} (a shared file system).")
+
+
+def queued_jobs(grid):
+    """Job ids of this grid's array still queued or running on SLURM (squeue), [] when none or no squeue."""
+    if shutil.which("squeue") is None:
+        return []
+    p = subprocess.run(["squeue", "-h", "-u", os.environ.get("USER", ""), "-n", f"sweep-{grid}", "-o", "%i"],
+                       capture_output=True, text=True)
+    return p.stdout.split() if p.returncode == 0 else []
 
 
 def make_executor(args, local):
@@ -671,6 +782,10 @@ def make_executor(args, local):
                       tasks_per_node=1)
         if args.slurm_partition:
             params["slurm_partition"] = args.slurm_partition
+        if args.slurm_extra:
+            params["slurm_additional_parameters"] = dict(kv.split("=", 1) for kv in args.slurm_extra)
+        if args.slurm_setup:
+            params["slurm_setup"] = list(args.slurm_setup)
         ex.update_parameters(**params)
     return ex
 
@@ -696,27 +811,30 @@ def run_submitit(args, jobs, on_done):
     local = args.launcher == "submitit-local"
     ex = make_executor(args, local)
     if not local:
-        submitted = ex.map_array(job_obj, pending)
+        submitted = ex.map_array(job_obj, pending) if pending else []
         array = submitted[0].job_id.split("_")[0] if submitted else "-"
         print(f"submitted {len(submitted)} jobs to SLURM as array {array}; submitit logs in "
               f"{Path(args.submitit_dir) / args.grid}; read the runs later with --only-report", flush=True)
-        return 0, 0, 0
-    n_done = n_failed = 0
+        return 0, 0, 0, 0
+    n_done = n_failed = n_stopped = 0
     for i in range(0, len(pending), args.workers):
         wave = pending[i:i + args.workers]
         for job, sj in zip(wave, ex.map_array(job_obj, wave)):
             try:
                 outcome = sj.result()
             except Exception as e:  # noqa: BLE001 - a failed job: its failed.json has the details
-                print(f"FAILED {job['variant']} {job['env']} seed {job['seed']}: {str(e).strip().splitlines()[-1]}",
+                why = str(e).strip().splitlines()[-1]
+                stopped = "not failed:" in why  # a signal from outside stopped it: the next invocation resumes it
+                print(f"{'stopped' if stopped else 'FAILED'} {job['variant']} {job['env']} seed {job['seed']}: {why}",
                       flush=True)
-                n_failed += 1
+                n_failed += not stopped
+                n_stopped += stopped
                 continue
             print(f"{outcome} {job['variant']} {job['env']} seed {job['seed']} (submitit job {sj.job_id})", flush=True)
             if outcome == "done":
                 n_done += 1
                 on_done(job)
-    return n_done, n_failed, 0
+    return n_done, n_failed, 0, n_stopped
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -931,8 +1049,10 @@ def progress_lines(grid, todo):
 def bellman_table(labels, runs_per_label, total):
     """Every variant's squared Bellman error: each run's median and largest value over its second half, and its
     largest value over the whole run with the step it was logged at."""
-    out = ["`losses/bellman_error` (the squared soft Bellman residual of the online critics on the training batch, "
-           "every `--log-every` steps), every variant. The second half of a run is its logged steps from half of its "
+    out = ["`losses/bellman_error` (every `--log-every` steps, on the training batch: the mean over the two "
+           "critics of each one's squared soft Bellman residual, r + gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), "
+           "the critic bootstrapping on itself, no target network), every variant. The second half of a run is its "
+           "logged steps from half of its "
            f"last logged step on (steps >= {total // 2:,} of a {total:,}-step run). A largest value far above the "
            "second half's is a transient (its step says when), not a lasting divergence.", "",
            "| variant | runs | second half: geometric mean over runs of each run's median | per seed: median, "
@@ -1080,7 +1200,8 @@ def write_report(args, command, rewritten):
         "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
         "100K-step run without a single gradient step.",
         "- A run whose values stop being finite ends with the scripts' exit code 3 (diverged); the runner records "
-        "it as finished (`\"diverged\": true` in its `result.json`) and the tables mark it †.",
+        "it as finished (`\"diverged\": true` in its `result.json`) and the tables mark it †; its final return "
+        "is its last evaluation before it diverged (which flatters the diverged variant).",
         "",
     ]
     for g in grids:
@@ -1165,10 +1286,11 @@ def write_report(args, command, rewritten):
             # orderings
             claims = claims_for(env, labels)
             if claims:
-                lines += ["Orderings the paper claims, at this budget (95% Welch-t CI of the difference of means; "
-                          "holds = CI above 0, does not hold = CI below 0, else undecided). The verdict is on the "
-                          "final return, Table 2's statistic; the one on the last fifth of the run is a second look, "
-                          "not counted in the summary ("
+                lines += ["Orderings the paper claims, at this budget (95% Welch-t CI of the difference of means, "
+                          "for the Bellman error of the runs' log10 medians, i.e. of the log of the ratio; holds = CI "
+                          "above 0 (a ratio above 1), does not hold = CI below 0, else undecided). The verdict is on "
+                          "the final return, Table 2's statistic; the one on the last fifth of the run is a second "
+                          "look, not counted in the summary ("
                           + (f"less noisy: each run's mean over its evaluations from 80% of the budget on, "
                               f"{np.median(late_counts):.0f} per run (median), instead of its last one"
                              if late_counts and np.median(late_counts) > 1 else
@@ -1266,9 +1388,12 @@ def write_report(args, command, rewritten):
                 fig.tight_layout()
                 fig.savefig(fig_be, dpi=90)
                 plt.close(fig)
+                shown = [lab for lab in be_labels if runs.get((env, lab))]
+                missing = [lab for lab in be_labels if lab not in shown]
                 lines += [f"![Bellman error]({fig_be.name})", "",
-                          f"`{fig_be.name}`: `losses/bellman_error` of every run of "
-                          f"{', '.join(be_labels)}, as logged (every `--log-every` steps).", ""]
+                          f"`{fig_be.name}`: `losses/bellman_error` of every run of {', '.join(shown)}, as logged "
+                          "(every `--log-every` steps)" + (f"; no finished run yet: {', '.join(missing)}"
+                                                           if missing else "") + ".", ""]
         lines += provenance_lines(runs)
         todo = [j for j in jobs if not job_done(j)]
         lines += progress_lines(grid, todo)
@@ -1287,7 +1412,11 @@ def write_report(args, command, rewritten):
               "- `python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition <partition> "
               "--timeout-min 1440 --array-parallelism 256`: Table 2 in full (5 environments x 7 columns x 20 seeds, "
               "500K steps: 700 jobs) as one SLURM array through submitit; a job that is preempted or reaches its "
-              "time limit is requeued and resumes from its checkpoint. `--dry-run` lists the jobs.",
+              "time limit is requeued and resumes from its checkpoint. `--dry-run` lists the jobs and what sbatch is "
+              "given; `--slurm-extra account=<a> qos=<q>` adds sbatch options, `--slurm-setup '<shell line>'` runs "
+              "lines before each script; the jobs run this checkout's Python and scripts by their paths, so the "
+              "compute nodes must see them (and `--raw-dir`) at the same paths; while the array is queued or "
+              "running, the same command refuses to submit it again (it asks `squeue`).",
               f"- `python benchmarks/sweep.py --grid walker-must hopper-should lam-sweep --workers 2{dirs}`: the "
               "three study grids as one queue, in that order (what is finished is skipped).", ""]
     tmp = Path(str(out) + ".tmp")
@@ -1355,11 +1484,15 @@ def check_args(args):
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
         fail(f"unknown variant(s) {unknown} (known: {', '.join(VARIANTS)})")
+    if args.overrides or args.flags:
+        check_script_flags(args)
     bad_env = [e for e in args.envs if e not in gym_registry()]
     if bad_env:
         fail(f"unknown environment(s) {bad_env} (not in Gymnasium's registry)")
     if args.total_timesteps < 0 or any(s < 0 for s in args.seeds):
         fail(f"--total-timesteps and --seeds must be >= 0, got {args.total_timesteps} and {list(args.seeds)}")
+    if any(s >= 2**32 for s in args.seeds):  # the scripts' own limit (numpy's seeds), before a grid of failures
+        fail(f"--seeds must be < 2^32, got {[s for s in args.seeds if s >= 2**32]}")
     bad = [s for s in args.seeds if s not in GRIDS[args.grid].seeds]
     if bad and not is_custom(args):
         seeds = GRIDS[args.grid].seeds
@@ -1367,6 +1500,12 @@ def check_args(args):
              "--envs or --total-timesteps)")
     if args.dry_run and args.only_report:
         fail("--dry-run and --only-report exclude each other")
+    for kv in args.slurm_extra:
+        key = kv.split("=", 1)[0]
+        if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_-]*=\S.*", kv):
+            fail(f"--slurm-extra takes KEY=VALUE options (e.g. account=myproj), got '{kv}'")
+        if key.replace("_", "-") in OWN_SBATCH:
+            fail(f"--slurm-extra {kv}: {key} has its own flag ({OWN_SBATCH[key.replace('_', '-')]})")
     if args.launcher == "slurm" and not args.dry_run and not args.only_report and shutil.which("srun") is None:
         fail("--launcher slurm needs a SLURM cluster (no `srun` on PATH); use --dry-run to list the jobs here")
     for d in (args.raw_dir, str(Path(args.out_md).parent), args.submitit_dir):
@@ -1414,7 +1553,7 @@ def gym_registry():
 
 
 def main():
-    cli = tyro.cli(Args)
+    cli = parse_flags(Args)
     if not cli.grid:
         fail("--grid needs at least one grid name (known: " + ", ".join(GRIDS) + ")")
     cli = replace(cli, grid=tuple(dict.fromkeys(cli.grid)))  # a name given twice runs once
@@ -1423,8 +1562,8 @@ def main():
             fail(f"unknown grid '{one}' (known: {', '.join(GRIDS)})")
     if len(cli.grid) > 1:  # one report page covers several grids only for the study's grids
         if is_custom_flags(cli) or cli.seeds or cli.only_report:
-            fail("several grids take no --variants, --envs, --total-timesteps, --seeds or --only-report: name one "
-                 "grid for those")
+            fail("several grids take no --variants, --envs, --overrides, --flags, --total-timesteps, --seeds or "
+                 "--only-report: name one grid for those")
         others = [g for g in cli.grid if g not in STUDY_GRIDS]
         if others:
             fail(f"several grids run as one queue only for the study's grids ({', '.join(STUDY_GRIDS)}), whose "
@@ -1455,6 +1594,8 @@ def main():
         for args, _, jobs in per_grid:
             n_done = sum(job_done(j) for j in jobs)
             print(f"# grid {args.grid}: {len(jobs)} jobs ({n_done} done), launcher {args.launcher}")
+            if args.launcher == "slurm":
+                print(slurm_summary(args, len(jobs) - n_done))
             for j in jobs:
                 print(f"{'done' if job_done(j) else 'todo'}  cd {j['folder']} && OMP_NUM_THREADS=1 python "
                       f"{ROOT / j['script']} {' '.join(j['argv'])}")
@@ -1494,13 +1635,19 @@ def main():
     t0 = time.time()
     jobs = [j for _, _, grid_jobs in per_grid for j in grid_jobs]
     if args.launcher == "local":  # one pool for all the grids: a core freed at the end of one starts the next
-        n_done, n_failed, n_skipped = run_local(args, jobs, on_done)
+        n_done, n_failed, n_skipped, n_stopped = run_local(args, jobs, on_done)
     else:  # one job array (submitit folder) per grid
         check_scripts_committed(args, [j for j in jobs if not job_done(j)])
-        n_done = n_failed = n_skipped = 0
+        for grid_args, _, _ in per_grid:  # a second array would run the same jobs beside the first
+            ids = queued_jobs(grid_args.grid) if args.launcher == "slurm" else []
+            if ids:
+                fail(f"grid {grid_args.grid} has {len(ids)} job(s) queued or running on SLURM ({ids[0]}...); "
+                     "submit again when they have ended, or scancel them first")
+        n_done = n_failed = n_skipped = n_stopped = 0
         for grid_args, _, grid_jobs in per_grid:
             counts = run_submitit(grid_args, grid_jobs, on_done)
-            n_done, n_failed, n_skipped = (x + y for x, y in zip((n_done, n_failed, n_skipped), counts))
+            n_done, n_failed, n_skipped, n_stopped = (x + y for x, y in zip((n_done, n_failed, n_skipped, n_stopped),
+                                                                            counts))
     left = sum(not job_done(j) for j in jobs)
     print(f"sweep {' '.join(a.grid for a, _, _ in per_grid)}: {n_done} runs finished now, {n_failed} failed, {left} "
           f"of {len(jobs)} not finished ({(time.time() - t0) / 60:.1f} min)", flush=True)
@@ -1509,7 +1656,10 @@ def main():
     if n_failed:
         print(f"sweep.py: error: {n_failed} run(s) failed (see their failed.json)", file=sys.stderr)
         return 1
-    return 1 if (n_skipped and args.launcher != "slurm") else 0
+    if n_stopped:
+        print(f"sweep.py: {n_stopped} run(s) stopped by a signal from outside the runner; the same command resumes "
+              "them", file=sys.stderr)
+    return 1 if ((n_skipped or n_stopped) and args.launcher != "slurm") else 0
 
 
 if __name__ == "__main__":

@@ -87,6 +87,16 @@ def tiny_datasets(tmp_path, *names, broken=False):
     return folder
 
 
+BENCHMARKS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "common.py")
+
+
+@pytest.mark.parametrize("script", BENCHMARKS)
+def test_a_flag_tyro_cannot_parse_is_one_line_and_exit_2(run_script, script):
+    """tyro draws a box for a flag it cannot parse; every benchmark turns it into one line, as the training scripts."""
+    p = run_script(f"benchmarks/{script}", "--no-such-flag", "1")
+    one_line(p, 2, "--no-such-flag", script)
+
+
 def test_policy_eval_bad_input_is_one_line(run_script, tmp_path):
     p = run_script("benchmarks/policy_eval.py", "--workers", 0, "--out-md", tmp_path / "pe.md")
     one_line(p, 2, "--workers must be positive", "policy_eval.py")

@@ -6,6 +6,7 @@ import runpy
 import signal
 import subprocess
 import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -314,9 +315,11 @@ def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, mes
     assert not (tmp_path / "runs").exists()  # stopped before any work
 
 
-@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGUSR2])
 def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
-    """Ctrl-C or a kill in the middle of a long run: the events written so far are all on disk."""
+    """Ctrl-C, a kill or SLURM's time-limit warning in the middle of a long run: the events written so far are all
+    on disk, and the checkpoint is written even when SIGTERM / SIGUSR2 keeps coming (a scheduler or a process group
+    signals every process, and a runner passes the stop on)."""
     proc = subprocess.Popen([sys.executable, str(ROOT / "dqn_doubel.py"), "--env-id", "CartPole-v1", "--threads", "1",
                              "--total-timesteps", "1000000", "--learning-starts", "100", "--batch-size", "32",
                              "--log-every", "50", "--eval-every", "0", "--buffer-size", "10000"], cwd=tmp_path,
@@ -326,8 +329,11 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
         if line.startswith("step=500 "):
             break
     proc.send_signal(how)
+    while how != signal.SIGINT and proc.poll() is None:  # repeats while it saves (before: the first repeat exited)
+        time.sleep(0.005)
+        proc.send_signal(how)
     proc.wait(timeout=60)
-    assert proc.returncode == 128 + how  # 130 for SIGINT, 143 for SIGTERM, after saving
+    assert proc.returncode == 128 + how  # 130 for SIGINT, 143 for SIGTERM, 140 for SIGUSR2, after saving
     scalars = read_scalars(only_run_dir(tmp_path))
     steps = [s for s, _ in scalars["losses/doubel_loss"]]
     assert steps[:9] == list(range(100, 501, 50))

@@ -55,6 +55,11 @@ def results(tmp_path):
     (["--variants", "SAC", "PPO", "--dry-run"], "unknown variant(s) ['PPO']"),
     (["--envs", "Hopper-v99", "--dry-run"], "unknown environment(s) ['Hopper-v99']"),
     (["--total-timesteps", "-5", "--dry-run"], "--total-timesteps and --seeds must be >= 0"),
+    (["--variants", "SAC", "--seeds", "4294967296", "--dry-run"], "--seeds must be < 2^32, got [4294967296]"),
+    (["--variants", "DouBel", "--flags", "nope=1", "--dry-run"], "sac_doubel.py has no flag --nope (from 'nope=1'"),
+    (["--variants", "DouBel", "--overrides", "seed=3", "--dry-run"], "--seed in 'seed=3': the runner sets it"),
+    (["--variants", "DouBel", "--overrides", "lam 0.2", "--dry-run"], "script flags are NAME=VALUE items"),
+    (["--variants", "SAC", "DouBel", "--overrides", "lam=0.2", "--dry-run"], "sac.py has no flag --lam"),
     (["--variants", "DQN", "--envs", "Hopper-v4"], "DQN (dqn.py) needs a discrete action space; Hopper-v4 has Box"),
     (["--variants", "SAC", "--envs", "CartPole-v1"], "SAC (sac.py) needs a continuous (Box) action space"),
 ])  # fmt: skip
@@ -111,6 +116,19 @@ def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_stud
     p = run_sweep(*shlex.split(flags), "--dry-run", "--raw-dir", tmp_path / "raw")
     assert name == "custom-900steps" and p.stdout.startswith("# grid custom-900steps: 1 jobs"), (flags, p.stderr)
     assert "--seed 4 --total-timesteps 900 --threads 1 --target-every 10" in p.stdout
+    assert grid.note == "" and sweep.GRIDS["walker-must"].note  # the named grid's note is about its own runs
+    # script flags: --overrides crossed with every variant, --flags added to every run; the report's command rebuilds it
+    args = sweep.Args(grid="walker-must", variants=("DouBel", "DouBel (NB)"), envs=("Hopper-v4",), seeds=(1,),
+                      overrides=("lam=0.05", "lam=0.2,tau=0.01"), flags="checkpoint-every=10000,save-model")
+    name, grid, flags = sweep.selected_grid(args)
+    p = run_sweep(*shlex.split(flags), "--dry-run", "--raw-dir", tmp_path / "raw")
+    jobs = [line for line in p.stdout.splitlines() if line.startswith("todo")]
+    assert p.returncode == 0 and len(jobs) == 4, p.stdout + p.stderr
+    assert jobs[1].endswith("sac_doubel.py --env-id Hopper-v4 --seed 1 --total-timesteps 100000 --threads 1 --lam 0.2 "
+                            "--tau 0.01 --checkpoint-every 10000 --save-model"), jobs[1]
+    assert "/custom-100000steps/DouBel_NB__lam_0.05/Hopper-v4/seed1 " in jobs[2]
+    p = run_sweep("--grid", "lam-sweep", "--flags", "save-model", "--dry-run", "--raw-dir", tmp_path / "raw")
+    assert p.stdout.count("--lam ") == 15 and p.stdout.count("--checkpoint-every 10000 --save-model") == 15, p.stdout
     # no flags: runs_benchmark/ (git-ignored), not the committed benchmarks/results/
     p = run_sweep("--grid", "walker-must", "--dry-run")
     assert p.returncode == 0 and f"{ROOT}/runs_benchmark/sweep_raw/walker-must/SAC/" in p.stdout, p.stdout
@@ -138,7 +156,7 @@ def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_repor
         calls.append((args.workers, [j["grid"] for j in jobs]))
         on_done(jobs[0])
         on_done(jobs[-1])
-        return 2, 0, 0
+        return 2, 0, 0, 0
 
     def fake_run(cmd, **kwargs):
         children.append(cmd)
@@ -246,6 +264,107 @@ def test_killed_mid_grid_resumes_without_redoing_a_finished_run(tmp_path):
     p = run_sweep(*tiny_args(tmp_path, "--seeds", "1", "--no-report"))  # everything done: nothing is redone
     assert p.returncode == 0 and "0 runs finished now" in p.stdout and "starts" not in p.stdout, p.stdout
     assert results(tmp_path) == after
+
+
+def children_of(pid):
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+@pytest.mark.parametrize("target", ["script", "process group"])
+def test_a_script_stopped_by_a_signal_is_interrupted_not_failed_and_resumes(tmp_path, target):
+    """SIGTERM to the script alone (a `kill`, a scheduler's preemption) or to the runner's whole process group
+    (Ctrl-C, `timeout`, SLURM signalling every process): the script writes its checkpoint, even though the runner
+    passes its own SIGTERM on a moment later; the run is interrupted, never failed; the next invocation resumes it."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    out = tmp_path / "runner.log"
+    with open(out, "w") as log:
+        proc = subprocess.Popen([sys.executable, str(SWEEP), *map(str, tiny_args(
+            tmp_path, "--seeds", "1", "--total-timesteps", "20000", "--no-report"))], cwd=ROOT, env=env, stdout=log,
+            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    grid = sweep.replace(sweep.GRIDS["tiny"], total_timesteps=20000)
+    job = sweep.list_jobs("tiny-20000steps", grid, tmp_path / "raw", seeds=(1,))[0]  # DQN, the first to run
+    folder = Path(job["folder"])
+    deadline = time.time() + 120
+    while not ((folder / "stdout.log").exists() and "run: " in (folder / "stdout.log").read_text()):
+        assert time.time() < deadline and proc.poll() is None, out.read_text()
+        time.sleep(0.1)
+    if target == "script":
+        (script,) = children_of(proc.pid)
+        os.kill(script, signal.SIGTERM)
+        while "stopped DQN CartPole-v1 seed 1 by a signal from outside" not in out.read_text():
+            assert time.time() < deadline and proc.poll() is None, out.read_text()
+            time.sleep(0.1)
+        assert "FAILED" not in out.read_text()
+        proc.send_signal(signal.SIGTERM)  # the runner, which went on with the next run
+    else:
+        os.killpg(proc.pid, signal.SIGTERM)
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM, out.read_text()
+    assert json.loads((folder / "attempts.json").read_text())[0]["rc"] == 128 + signal.SIGTERM, out.read_text()
+    assert not (folder / "failed.json").exists() and not (folder / "result.json").exists()
+    assert list(folder.glob("runs/*/checkpoint.pt")), out.read_text()  # written on the first signal
+    cmd, resumed = sweep.prepare(job)
+    assert resumed and "--resume" in cmd
+
+
+def test_submitit_job_whose_script_a_signal_stopped_is_not_failed(tmp_path, monkeypatch):
+    """On SLURM the signal reaches the script too; when submitit's own handler does not requeue the job, the job
+    ends with an error that says the run is resumable, and leaves no failed.json."""
+    monkeypatch.setattr(sweep, "INTERRUPT_WAIT_S", 0)
+    script = tmp_path / "fake.py"
+    script.write_text(FAKE_SCRIPT)
+    folder = tmp_path / "raw" / "seed1"
+    job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": ["--seed", "1"],
+           "folder": str(folder)}
+    job_obj = sweep.submitit_job_class()()
+
+    def kill_the_script():
+        deadline = time.time() + 60
+        while not (folder / "started").exists() and time.time() < deadline:
+            time.sleep(0.05)
+        os.kill(int((folder / "started").read_text()), signal.SIGTERM)
+
+    import threading
+
+    threading.Thread(target=kill_the_script, daemon=True).start()
+    with pytest.raises(RuntimeError, match="not failed: its checkpoint stays"):
+        job_obj(job)
+    assert (folder / "runs" / "r" / "checkpoint.pt").exists() and not (folder / "failed.json").exists()
+    assert json.loads((folder / "attempts.json").read_text())[0]["rc"] == 143
+    assert sweep.prepare(job)[1]  # the next submission resumes it
+
+
+def test_slurm_dry_run_says_what_it_submits_and_a_queued_array_is_not_submitted_twice(tmp_path, monkeypatch):
+    p = run_sweep("--grid", "tiny", "--launcher", "slurm", "--slurm-partition", "cpu", "--slurm-extra", "account=me",
+                  "qos=low", "--slurm-setup", "module load python", "--dry-run", "--raw-dir", tmp_path / "raw")
+    assert p.returncode == 0, p.stderr
+    head = p.stdout.splitlines()[1]
+    for part in ("4 jobs", "--job-name=sweep-tiny", "--partition=cpu", "--time=1440", "--cpus-per-task=1", "--mem=8GB",
+                 "%256", "--signal=USR2@90", "--account=me --qos=low", "module load python", sys.executable):
+        assert part in head, (part, head)
+    for bad, message in ((["--slurm-extra", "account"], "--slurm-extra takes KEY=VALUE options"),
+                         (["--slurm-extra", "time=60"], "time has its own flag (--timeout-min)")):
+        p = run_sweep("--grid", "tiny", "--launcher", "slurm", *bad, "--dry-run", "--raw-dir", tmp_path / "raw")
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
+    # a cluster, faked: srun and squeue on PATH; squeue lists this grid's array as queued
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name, body in (("srun", "exit 0"), ("squeue", 'echo "$@" > ' + str(tmp_path / "squeue.args") + '; echo 41_3')):
+        (bin_dir / name).write_text(f"#!/bin/sh\n{body}\n")
+        (bin_dir / name).chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    submitted, make_executor = [], sweep.make_executor
+    monkeypatch.setattr(sweep, "make_executor", lambda *a: submitted.append(a))
+    monkeypatch.setattr(sys, "argv", ["sweep.py", *map(str, tiny_args(tmp_path, "--launcher", "slurm"))])
+    with pytest.raises(SystemExit) as e:
+        sweep.main()
+    assert e.value.code == 2 and submitted == []
+    assert "-n sweep-tiny" in (tmp_path / "squeue.args").read_text()
+    # what the executor is given (submitit builds it against the fake srun)
+    args = sweep.Args(grid="tiny", slurm_partition="cpu", slurm_extra=("account=me",), slurm_setup=("module load x",),
+                      submitit_dir=str(tmp_path / "submitit"))
+    params = make_executor(args, local=False)._executor.parameters
+    assert params["partition"] == "cpu" and params["additional_parameters"] == {"account": "me"}
+    assert params["setup"] == ["module load x"] and params["array_parallelism"] == 256
 
 
 def test_submitit_local_executor_runs_the_grid_and_a_rerun_redoes_nothing(tmp_path):
@@ -412,7 +531,7 @@ def on_term(*_):
     open("runs/r/checkpoint.pt", "w").write("state")
     sys.exit(143)
 signal.signal(signal.SIGTERM, on_term)
-open("started", "w").close()
+open("started", "w").write(str(os.getpid()))
 while True:
     time.sleep(0.05)
 """
