@@ -645,7 +645,15 @@ if __name__ == "__main__":
     # SIGINT: finish the step, save, exit 128 + the signal (143 / 140 / 130). Only a second Ctrl-C exits at once: a
     # repeated SIGTERM or SIGUSR2 (a scheduler or a process group signals every process) must not cut the save short
     stop = []
-    on_signal = lambda signum, _: stop.append(signum) if not stop else signum == signal.SIGINT and sys.exit(130)
+
+    def on_signal(signum, _):
+        if not stop:
+            stop.append(signum)
+            os.write(2, b"stopping after this step, saving first (a second Ctrl-C quits at once, unsaved)\n")
+        elif signum == signal.SIGINT:
+            os.write(2, b"quit unsaved: the run keeps its last periodic checkpoint\n")
+            sys.exit(130)
+
     handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)}
     writer = SummaryWriter(run_dir, flush_secs=10, purge_step=start_step + 1 if ckpt is not None else None)
     if ckpt is None:

@@ -7,9 +7,9 @@ OMP_NUM_THREADS=1, started in its own job folder `<raw-dir>/<grid>/<variant>/<en
 - an interrupted one restarts from its checkpoint when the script supports it (its `--help` mentions `--resume`
   and the folder holds `runs/*/checkpoint.pt`: `python <script> --resume runs/<run> <same flags>`), else from
   scratch (the half run's folder is deleted first);
-- a script stopped by a signal, by the runner or from outside it (a scheduler's SIGTERM or SIGUSR2, a `kill`, a
-  Ctrl-C: exit code 128 + the signal, or killed by it), is interrupted, never failed: its checkpoint stays and the
-  next invocation resumes it;
+- a script stopped by a signal, by the runner or from outside it (a scheduler's SIGTERM or SIGUSR2, a `kill`: exit
+  code 128 + the signal, or killed by one of those), is interrupted, never failed: its checkpoint stays and the next
+  invocation resumes it (a SIGKILL from outside the runner, e.g. the out-of-memory killer, is a failure);
 - a failed one (any other exit code but 0 and 3, diverged) leaves `failed.json` (command, exit code, last 20 lines
   of stderr) and is tried again, from scratch, by the next invocation; the runner exits 1 at the end when any run
   failed or was stopped from outside.
@@ -17,9 +17,11 @@ OMP_NUM_THREADS=1, started in its own job folder `<raw-dir>/<grid>/<variant>/<en
 wall time, the exit code, the start and end dates and whether the run was resumed.
 
 Launchers: `local` (default) runs --workers subprocesses at a time on this machine; `slurm` submits the grid as a
-job array through submitit (requeued on preemption or time-out: SLURM's SIGUSR2 reaches the job and its script,
-which writes its checkpoint and exits; the job waits for that and the requeued job resumes it); `submitit-local` is
-the same submitit code path on this machine (submitit's LocalExecutor), which is how CI tests the cluster path.
+job array through submitit: 90 s before a job's time limit SLURM sends SIGUSR2 to the job and its script, which
+writes its checkpoint and exits, and submitit requeues the job, which resumes it; a preemption sends SIGTERM, on
+which the script writes its checkpoint too, and the cluster's requeue (PreemptMode=REQUEUE) or a resubmission of
+the grid resumes it. `submitit-local` is the same submitit code path on this machine (submitit's LocalExecutor),
+which is how CI tests the cluster path.
 
 After each finished run (and with --only-report) the report is rewritten from the runs' TensorBoard logs:
 benchmarks/results/sample_efficiency.md and its PNGs (final deterministic evaluation return per variant, mean and
@@ -49,6 +51,8 @@ runner before it starts anything.
 import calendar
 import fcntl
 import functools
+import getpass
+import hashlib
 import json
 import math
 import os
@@ -303,9 +307,10 @@ def list_jobs(grid_name, grid, raw_dir, seeds=()):
 # result (SAC (T10) blowing up is what the paper reports), so it is recorded as finished, with "diverged": true.
 DIVERGED = 3
 # A script stopped by a signal: it exits 128 + the signal after writing its checkpoint (SIGINT, SIGTERM, SIGUSR2:
-# the training scripts' stop signals), or a signal killed it (its last periodic checkpoint stays).
+# the training scripts' stop signals), or one of them killed it (its last periodic checkpoint stays). Not SIGKILL:
+# from outside the runner that is the out-of-memory killer, and resuming would only meet it again.
 STOPPED = {128 + s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)} | {
-    -s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2, signal.SIGKILL)}
+    -s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)}
 
 
 def job_done(job):
@@ -377,7 +382,7 @@ def check_script_flags(args):
             fail(f"{' '.join(taken)} in '{text}': the runner sets it (use --envs, --seeds, --total-timesteps)")
         for variant in args.variants or GRIDS[args.grid].variants:
             script = VARIANTS[variant][0]
-            unknown = [n for n in names if not re.search(rf"{re.escape(n)}\b", script_help(script))]
+            unknown = [n for n in names if not re.search(rf"(?<![\w-]){re.escape(n)}(?![\w-])", script_help(script))]
             if unknown:
                 fail(f"{script} has no flag {' '.join(unknown)} (from '{text}'; see python {script} --help)")
 
@@ -472,8 +477,10 @@ class Attempt:
         self.t0 = time.time()
         self.stdout = open(self.folder / "stdout.log", "a")
         self.stderr = open(self.folder / "stderr.log", "a")
+        # its own process group: a terminal's Ctrl-C or `timeout` reaches the runner alone, which passes it on once
         self.proc = subprocess.Popen(self.cmd, cwd=self.folder, env=child_env(), stdout=self.stdout,
-                                     stderr=self.stderr, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
+                                     stderr=self.stderr, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent,
+                                     process_group=0)
         return True
 
     def finish(self, rc):
@@ -581,7 +588,8 @@ def report_line(job, outcome, attempt):
         note = ", DIVERGED (exit 3): recorded as finished" if attempt.record.get("rc") == DIVERGED else ""
         print(f"done   {where} ({wall:.0f} s{', resumed' if attempt.resumed else ''}{note})", flush=True)
     elif outcome == "failed":
-        print(f"FAILED {where}: rc {attempt.record['rc']}; last lines of its stderr:", flush=True)
+        oom = " (SIGKILL: out of memory? dmesg or sacct say)" if attempt.record["rc"] == -signal.SIGKILL else ""
+        print(f"FAILED {where}: rc {attempt.record['rc']}{oom}; last lines of its stderr:", flush=True)
         for line in tail(attempt.folder / "stderr.log"):
             print(f"    {line}", flush=True)
     elif attempt.stopping:
@@ -600,7 +608,7 @@ class Stop(Exception):
     pass
 
 
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # USR2: a local sweep inside an sbatch job
 INTERRUPT_WAIT_S = 120  # submitit: how long a job whose script a signal stopped waits for its own requeue signal
 
 
@@ -659,11 +667,15 @@ def run_local(args, jobs, on_done):
             if not started:
                 time.sleep(0.5)
             for attempt in list(running):
-                rc = attempt.proc.poll()
-                if rc is None:
-                    continue
-                running.remove(attempt)
-                outcome = attempt.finish(rc)
+                signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)  # a stop comes before or after the record
+                try:
+                    rc = attempt.proc.poll()
+                    if rc is None:
+                        continue
+                    running.remove(attempt)
+                    outcome = attempt.finish(rc)
+                finally:
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
                 report_line(attempt.job, outcome, attempt)
                 n_done += outcome == "done"
                 n_failed += outcome == "failed"
@@ -671,7 +683,7 @@ def run_local(args, jobs, on_done):
                 if outcome == "done":
                     on_done(attempt.job)
     except Stop as e:
-        for s in STOP_SIGNALS:  # a second Ctrl-C must not cut the clean stop short
+        for s in STOP_SIGNALS:  # a second Ctrl-C must not cut the clean stop short (the scripts do not see it)
             signal.signal(s, signal.SIG_IGN)
         print(f"sweep.py: stopping: SIGTERM to {len(running)} running script(s), which keep their logs", flush=True)
         for attempt in running:
@@ -686,8 +698,9 @@ def run_local(args, jobs, on_done):
 
 class SweepJob:
     """The callable each submitit job runs: one grid job. Checkpointable (defined in submitit_job_class below), so
-    that on preemption or time-out submitit calls checkpoint(), which stops the script with SIGTERM (it writes its
-    checkpoint) and returns a DelayedSubmission of this same job: the requeued job resumes it."""
+    that on SIGUSR2 (the time-limit warning) submitit calls checkpoint(), which waits for the script to write its
+    checkpoint and exit (it got the same signal; else it is told with SIGTERM) and returns a DelayedSubmission of
+    this same job: the requeued job resumes it."""
 
     def __init__(self):
         self.attempt = None
@@ -742,14 +755,20 @@ def submitit_job_class():
 
 OWN_SBATCH = {"partition": "--slurm-partition", "time": "--timeout-min", "cpus-per-task": "--cpus-per-task",
               "mem": "--mem-gb", "array": "--array-parallelism", "signal": "submitit's USR2, which the scripts save on",
-              "job-name": "sweep-<grid>, which the resubmission check looks for"}
+              "job-name": "sweep-<grid>-<hash>, which the resubmission check looks for"}
+
+
+def job_name(args):
+    """sweep-<grid>-<hash of the grid's flags and --raw-dir>: two grids or two studies never share a name."""
+    key = f"{GRID_FLAGS.get(args.grid, args.grid)}|{Path(args.raw_dir).resolve()}"
+    return f"sweep-{args.grid}-{hashlib.sha1(key.encode()).hexdigest()[:8]}"
 
 
 def slurm_summary(args, n_jobs):
     """What --launcher slurm submits, in sbatch's words (the --dry-run header)."""
     extra = "".join(f" --{kv.split('=', 1)[0].replace('_', '-')}={kv.split('=', 1)[1]}" for kv in args.slurm_extra)
     setup = f"; before the script each job runs: {'; '.join(args.slurm_setup)}" if args.slurm_setup else ""
-    return (f"# slurm: one job array of {n_jobs} jobs through submitit, sbatch --job-name=sweep-{args.grid} "
+    return (f"# slurm: one job array of {n_jobs} jobs through submitit, sbatch --job-name={job_name(args)} "
             f"--partition={args.slurm_partition or '(the cluster default)'} --time={args.timeout_min} "
             f"--cpus-per-task={args.cpus_per_task} --mem={args.mem_gb:g}GB --array=...%{args.array_parallelism} "
             f"--signal=USR2@90{extra}{setup}. On USR2, 90 s before the time limit, each script writes its "
@@ -759,12 +778,16 @@ def slurm_summary(args, n_jobs):
             f"and their checkpoints go under {Path(args.raw_dir).resolve()} (a shared file system).")
 
 
-def queued_jobs(grid):
-    """Job ids of this grid's array still queued or running on SLURM (squeue), [] when none or no squeue."""
+def queued_jobs(args):
+    """Job ids of this grid's array still queued or running on SLURM (squeue), [] when none."""
     if shutil.which("squeue") is None:
+        print("sweep.py: warning: no squeue on PATH: cannot check for a queued array of this grid", file=sys.stderr)
         return []
-    p = subprocess.run(["squeue", "-h", "-u", os.environ.get("USER", ""), "-n", f"sweep-{grid}", "-o", "%i"],
+    p = subprocess.run(["squeue", "-h", "-u", getpass.getuser(), "-n", job_name(args), "-o", "%i"],
                        capture_output=True, text=True)
+    if p.returncode != 0:
+        print(f"sweep.py: warning: squeue failed ({p.stderr.strip()}): cannot check for a queued array of this grid",
+              file=sys.stderr)
     return p.stdout.split() if p.returncode == 0 else []
 
 
@@ -774,11 +797,11 @@ def make_executor(args, local):
     folder = Path(args.submitit_dir).resolve() / args.grid / "%j"
     if local:
         ex = submitit.AutoExecutor(folder=folder, cluster="local", local_max_num_timeout=args.max_requeues)
-        ex.update_parameters(timeout_min=args.timeout_min, name=f"sweep-{args.grid}")
+        ex.update_parameters(timeout_min=args.timeout_min, name=job_name(args))
     else:
         ex = submitit.AutoExecutor(folder=folder, cluster="slurm", slurm_max_num_timeout=args.max_requeues)
         params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
-                      slurm_array_parallelism=args.array_parallelism, name=f"sweep-{args.grid}", nodes=1,
+                      slurm_array_parallelism=args.array_parallelism, name=job_name(args), nodes=1,
                       tasks_per_node=1)
         if args.slurm_partition:
             params["slurm_partition"] = args.slurm_partition
@@ -1639,7 +1662,7 @@ def main():
     else:  # one job array (submitit folder) per grid
         check_scripts_committed(args, [j for j in jobs if not job_done(j)])
         for grid_args, _, _ in per_grid:  # a second array would run the same jobs beside the first
-            ids = queued_jobs(grid_args.grid) if args.launcher == "slurm" else []
+            ids = queued_jobs(grid_args) if args.launcher == "slurm" else []
             if ids:
                 fail(f"grid {grid_args.grid} has {len(ids)} job(s) queued or running on SLURM ({ids[0]}...); "
                      "submit again when they have ended, or scancel them first")

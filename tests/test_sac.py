@@ -379,6 +379,27 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
     assert set(model) == {"script", "args", "actor", "qf1", "qf2"}
 
 
+def test_a_second_ctrl_c_quits_at_once_unsaved(tmp_path):
+    """The first Ctrl-C is acknowledged at once and the run goes on to save; a second one (here during a long
+    evaluation, before the save) quits at once: exit 130, no checkpoint, and it says so."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / "sac.py"), "--env-id", "Pendulum-v1", "--threads", "1",
+                             "--total-timesteps", "1000000", "--learning-starts", "100", "--log-every", "50",
+                             "--eval-every", "501", "--eval-episodes", "200"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                            preexec_fn=default_signals)
+    for line in proc.stdout:
+        if line.startswith("step=500 "):
+            break
+    time.sleep(0.5)  # step 501's evaluation: 200 episodes of 200 steps, seconds long
+    proc.send_signal(signal.SIGINT)  # the step, and so the save, waits for the evaluation to end
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "stopping after this step, saving first" in err and "quit unsaved" in err, err
+    assert not (only_run_dir(tmp_path) / "checkpoint.pt").exists()
+
+
 # ---------------------------------------------------------------------------------------------------------------------
 # Guards: every float flag finite and in range, the seed, the run name, ids that cannot be made (in-process: fast)
 

@@ -60,6 +60,7 @@ def results(tmp_path):
     (["--variants", "DouBel", "--overrides", "seed=3", "--dry-run"], "--seed in 'seed=3': the runner sets it"),
     (["--variants", "DouBel", "--overrides", "lam 0.2", "--dry-run"], "script flags are NAME=VALUE items"),
     (["--variants", "SAC", "DouBel", "--overrides", "lam=0.2", "--dry-run"], "sac.py has no flag --lam"),
+    (["--variants", "SAC", "--flags", "eval=5", "--dry-run"], "sac.py has no flag --eval"),  # not --eval-every
     (["--variants", "DQN", "--envs", "Hopper-v4"], "DQN (dqn.py) needs a discrete action space; Hopper-v4 has Box"),
     (["--variants", "SAC", "--envs", "CartPole-v1"], "SAC (sac.py) needs a continuous (Box) action space"),
 ])  # fmt: skip
@@ -358,7 +359,9 @@ def test_slurm_dry_run_says_what_it_submits_and_a_queued_array_is_not_submitted_
     with pytest.raises(SystemExit) as e:
         sweep.main()
     assert e.value.code == 2 and submitted == []
-    assert "-n sweep-tiny" in (tmp_path / "squeue.args").read_text()
+    assert "-n sweep-tiny-" in (tmp_path / "squeue.args").read_text()  # the grid's name, with a hash of its flags
+    a, b = (sweep.Args(grid="tiny", raw_dir=str(tmp_path / d)) for d in "ab")  # two studies: two names
+    assert sweep.job_name(a) != sweep.job_name(b) and sweep.job_name(a).startswith("sweep-tiny-")
     # what the executor is given (submitit builds it against the fake srun)
     args = sweep.Args(grid="tiny", slurm_partition="cpu", slurm_extra=("account=me",), slurm_setup=("module load x",),
                       submitit_dir=str(tmp_path / "submitit"))
@@ -564,6 +567,22 @@ def test_submitit_checkpoint_stops_the_script_and_the_requeued_job_resumes(tmp_p
     assert result["attempts"][1]["cmd"][2:4] == ["--resume", "runs/r"] and result["attempts"][0]["rc"] == 143
     assert result["wall_s"] == round(sum(a["wall_s"] for a in result["attempts"]), 1)  # a resumed run: both parts
     assert not (folder / "runs" / "r" / "checkpoint.pt").exists()  # a finished run keeps no checkpoint
+
+
+def test_a_script_killed_by_sigkill_from_outside_is_a_failure(tmp_path):
+    """SIGKILL from outside the runner is the out-of-memory killer: resuming would meet it again, so the run fails
+    (failed.json, the next invocation starts afresh) and the runner says what it may be."""
+    script = tmp_path / "fake.py"
+    script.write_text(FAKE_SCRIPT)
+    folder = tmp_path / "raw" / "seed1"
+    job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": [], "folder": str(folder)}
+    attempt = sweep.Attempt(job)
+    assert attempt.start()
+    deadline = time.time() + 60
+    while not (folder / "started").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    os.kill(attempt.proc.pid, signal.SIGKILL)
+    assert attempt.finish(attempt.proc.wait()) == "failed" and (folder / "failed.json").exists()
 
 
 def test_an_attempt_whose_runner_was_killed_is_closed_with_its_last_write(tmp_path):
