@@ -311,11 +311,7 @@ def test_submitit_job_whose_script_a_signal_stopped_is_not_failed(tmp_path, monk
     """On SLURM the signal reaches the script too; when submitit's own handler does not requeue the job, the job
     ends with an error that says the run is resumable, and leaves no failed.json."""
     monkeypatch.setattr(sweep, "INTERRUPT_WAIT_S", 0)
-    script = tmp_path / "fake.py"
-    script.write_text(FAKE_SCRIPT)
-    folder = tmp_path / "raw" / "seed1"
-    job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": ["--seed", "1"],
-           "folder": str(folder)}
+    folder, job = fake_job(tmp_path)
     job_obj = sweep.submitit_job_class()()
 
     def kill_the_script():
@@ -540,15 +536,20 @@ while True:
 """
 
 
+def fake_job(tmp_path):
+    """A job (and its folder) whose script is FAKE_SCRIPT."""
+    script = tmp_path / "fake.py"
+    script.write_text(FAKE_SCRIPT)
+    folder = tmp_path / "raw" / "seed1"
+    return folder, {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": ["--seed", "1"],
+                    "folder": str(folder)}
+
+
 def test_submitit_checkpoint_stops_the_script_and_the_requeued_job_resumes(tmp_path):
     """What submitit does on preemption or time-out: call checkpoint() in the job, then run what it returns."""
     import submitit
 
-    script = tmp_path / "fake.py"
-    script.write_text(FAKE_SCRIPT)
-    folder = tmp_path / "raw" / "seed1"
-    job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": ["--seed", "1"],
-           "folder": str(folder)}
+    folder, job = fake_job(tmp_path)
     job_obj = sweep.submitit_job_class()()
     assert isinstance(job_obj, submitit.helpers.Checkpointable)
     attempt = sweep.Attempt(job)
@@ -572,10 +573,7 @@ def test_submitit_checkpoint_stops_the_script_and_the_requeued_job_resumes(tmp_p
 def test_a_script_killed_by_sigkill_from_outside_is_a_failure(tmp_path):
     """SIGKILL from outside the runner is the out-of-memory killer: resuming would meet it again, so the run fails
     (failed.json, the next invocation starts afresh) and the runner says what it may be."""
-    script = tmp_path / "fake.py"
-    script.write_text(FAKE_SCRIPT)
-    folder = tmp_path / "raw" / "seed1"
-    job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": [], "folder": str(folder)}
+    folder, job = fake_job(tmp_path)
     attempt = sweep.Attempt(job)
     assert attempt.start()
     deadline = time.time() + 60
