@@ -525,10 +525,14 @@ class Attempt:
         return "failed"
 
     def terminate(self, grace_s=120):
-        """SIGTERM the script (it writes its checkpoint and closes its logs), wait, SIGKILL if it hangs."""
-        self.stopping = True
+        """SIGTERM the script (it writes its checkpoint and closes its logs), wait, SIGKILL if it hangs. A script
+        that already exited on its own is not stopped: its exit code says how it ended (finished, failed)."""
         if self.proc is None:
             return None
+        rc = self.proc.poll()
+        if rc is not None:
+            return rc
+        self.stopping = True
         try:
             os.kill(self.proc.pid, signal.SIGTERM)
         except ProcessLookupError:
@@ -696,14 +700,19 @@ def run_local(args, jobs, on_done):
     return n_done, n_failed, len(pending), n_stopped
 
 
+def failure_line(job, rc):
+    return f"{job['variant']} {job['env']} seed {job['seed']}: rc {rc}; see {job['folder']}/failed.json"
+
+
 class SweepJob:
     """The callable each submitit job runs: one grid job. Checkpointable (defined in submitit_job_class below), so
     that on SIGUSR2 (the time-limit warning) submitit calls checkpoint(), which waits for the script to write its
     checkpoint and exit (it got the same signal; else it is told with SIGTERM) and returns a DelayedSubmission of
-    this same job: the requeued job resumes it."""
+    this same job: the requeued job resumes it. A job whose script failed (before the signal too) is not requeued."""
 
     def __init__(self):
         self.attempt = None
+        self.failed = None  # why the script failed, once it has: a failed run is not requeued
 
     def __call__(self, job):
         os.environ.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -721,12 +730,13 @@ class SweepJob:
         try:
             outcome = attempt.finish(rc)
             self.attempt = None
+            if outcome == "failed":
+                self.failed = failure_line(job, rc)
         finally:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGUSR2})
         report_line(job, outcome, attempt)
         if outcome == "failed":
-            raise RuntimeError(f"{job['variant']} {job['env']} seed {job['seed']}: rc {rc}; see "
-                               f"{job['folder']}/failed.json")
+            raise RuntimeError(self.failed)
         if outcome == "interrupted":  # SLURM signals every process of the job: give submitit's handler its turn
             time.sleep(INTERRUPT_WAIT_S)  # (it requeues the job and exits); else a resubmission resumes the run
             raise RuntimeError(f"{job['variant']} {job['env']} seed {job['seed']}: stopped by a signal (rc {rc}) "
@@ -740,11 +750,14 @@ class SweepJob:
         if attempt is not None and attempt.proc is not None:
             # the script got the same SIGUSR2 and is saving (the runner's SIGTERM is then ignored), or it is told now
             rc = attempt.terminate(grace_s=600) if attempt.proc.returncode is None else attempt.proc.returncode
-            attempt.finish(rc if rc is not None else -15)
+            if attempt.finish(rc if rc is not None else -15) == "failed":  # it had failed just before the signal
+                self.failed = failure_line(job, rc)
+        if self.failed:  # not requeued: the job ends with the failure (the next invocation starts the run afresh)
+            raise RuntimeError(self.failed)
         return submitit.helpers.DelayedSubmission(self, job)
 
     def __getstate__(self):  # the running script's handle stays with the process that started it
-        return {"attempt": None}
+        return {"attempt": None, "failed": None}
 
 
 def submitit_job_class():

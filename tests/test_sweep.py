@@ -570,6 +570,28 @@ def test_submitit_checkpoint_stops_the_script_and_the_requeued_job_resumes(tmp_p
     assert not (folder / "runs" / "r" / "checkpoint.pt").exists()  # a finished run keeps no checkpoint
 
 
+def test_a_script_that_failed_just_before_a_stop_is_failed_and_its_job_not_requeued(tmp_path):
+    """The stop (the runner's Ctrl-C, SLURM's SIGUSR2 to the job) comes after the script failed on its own and before
+    the runner saw it: the run is failed, not interrupted, and submitit does not requeue it (it would only resume
+    a failing run)."""
+    script = tmp_path / "fails.py"
+    script.write_text("import sys; sys.exit(1)\n")
+    folder = tmp_path / "raw" / "seed1"
+    job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": [],
+           "folder": str(folder)}
+    job_obj = sweep.submitit_job_class()()
+    attempt = sweep.Attempt(job)
+    assert attempt.start()
+    os.waitid(os.P_PID, attempt.proc.pid, os.WEXITED | os.WNOWAIT)  # it has exited; nobody has reaped it yet
+    job_obj.attempt = attempt  # as __call__ leaves it while the script runs
+    with pytest.raises(RuntimeError, match="rc 1; see .*failed.json"):
+        job_obj.checkpoint(job)
+    assert not attempt.stopping and (folder / "failed.json").exists()
+    assert json.loads((folder / "attempts.json").read_text())[0]["rc"] == 1
+    with pytest.raises(RuntimeError, match="rc 1"):  # a second signal (or one after __call__ saw it) neither
+        job_obj.checkpoint(job)
+
+
 def test_a_script_killed_by_sigkill_from_outside_is_a_failure(tmp_path):
     """SIGKILL from outside the runner is the out-of-memory killer: resuming would meet it again, so the run fails
     (failed.json, the next invocation starts afresh) and the runner says what it may be."""
