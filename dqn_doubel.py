@@ -44,7 +44,7 @@ class Args:
     threads: int = 1
     """torch CPU threads (0: torch's default, all cores); 1 keeps a run fast when other jobs share the cores"""
     save_model: bool = False
-    """save the Q-network to runs/<run_name>/model.pt at the end, at each checkpoint and on SIGTERM/SIGINT"""
+    """save the Q-network to runs/<run_name>/model.pt at the end, at each checkpoint and on SIGINT/SIGTERM/SIGUSR2"""
     capture_video: bool = False
     """record the first episode of each evaluation as an MP4 in runs/<run_name>/videos/"""
     checkpoint_every: int = 50_000

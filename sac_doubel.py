@@ -49,7 +49,7 @@ class Args:
     bf16: bool = False
     """matmuls in bf16 on CPUs with bf16 units (AMX, AVX512-BF16); weights, activations, Adam stay fp32"""
     save_model: bool = False
-    """save the actor and the critics to runs/<run_name>/model.pt at the end, at each checkpoint, on SIGTERM/SIGINT"""
+    """save the networks to runs/<run_name>/model.pt at the end, at each checkpoint and on SIGINT/SIGTERM/SIGUSR2"""
     capture_video: bool = False
     """record the first episode of each evaluation as an MP4 in runs/<run_name>/videos/"""
     checkpoint_every: int = 50_000
