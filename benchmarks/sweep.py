@@ -81,7 +81,10 @@ from common import fail, parse_flags, provenance, read_scalars  # noqa: E402
 VARIANT_NOTES = {"SAC": "Polyak-averaged target, the script's default",
                  "DouBel": "its defaults: --target-every 10 --lam 0.1",
                  "DouBel (NB)": "its defaults: --target-every 10 --lam 0.1",
-                 "SAC + BC (T10)": "its defaults: --target-every 10 --lam 0.1"}
+                 "SAC + BC (T10)": "its defaults: --target-every 10 --lam 0.1",
+                 "DQN": "its defaults: the target replaced every gradient step (--target-every 1)",
+                 "DQN + DouBel": "its defaults: --target-every 1 --lam 0.2",
+                 "SAC (SB3)": "stable-baselines3 2.9.2's SAC, the flags and evaluation of sac.py"}
 # label -> (script, flags). Every script's defaults are the paper's Table 3 settings; only the budget changes.
 VARIANTS = {
     "SAC": ("sac.py", ()),
@@ -93,7 +96,12 @@ VARIANTS = {
     "DouBel (NB, H3)": ("sac_doubel_nb.py", ("--critic-layers", "3")),
     "SAC + BC (T10)": ("sac_bc.py", ()),  # --target-every 10 is its default
     "DQN": ("dqn.py", ()),
-    "DQN + DouBel": ("dqn_doubel.py", ()),
+    "DQN + DouBel": ("dqn_doubel.py", ()),  # --lam 0.2 is its default
+    "DQN + DouBel (lam 0.2)": ("dqn_doubel.py", ()),  # the same runs as "DQN + DouBel", labelled for dqn-a4
+    "DQN + DouBel (lam 0.05)": ("dqn_doubel.py", ("--lam", "0.05")),
+    "DQN + DouBel (lam 0.1)": ("dqn_doubel.py", ("--lam", "0.1")),
+    # stable-baselines3's own SAC, the library the paper's SAC is (benchmarks/sb3_sac.py; not in requirements.txt)
+    "SAC (SB3)": ("benchmarks/sb3_sac.py", ()),
 }
 
 
@@ -136,6 +144,17 @@ GRIDS = {
     # "-" in the paper, run here all the same so the table has no hole)
     "paper": Grid(TABLE2_COLUMNS, ("Walker2d-v4", "Ant-v4", "Hopper-v4", "Humanoid-v4", "HalfCheetah-v4"),
                   tuple(range(1, 21)), 500_000),
+    # Is sac.py as strong as the library the paper built on? stable-baselines3 SAC beside walker-must's SAC runs
+    "sb3-baseline": Grid(("SAC (SB3)",), ("Walker2d-v4",), (1, 2, 3, 4, 5), 100_000),
+    # Table 2's budget on the environment of its largest gap; seeds 1-5 of both come before 6-8 (seed-major order)
+    "walker-500k": Grid(("SAC", "DouBel"), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,
+                        common_flags=("--checkpoint-every", "10000")),
+    "walker-500k-h3": Grid(("DouBel (H3)", "SAC (H3)"), ("Walker2d-v4",), (1, 2, 3, 4, 5), 500_000,
+                           common_flags=("--checkpoint-every", "10000")),
+    # App. A.4 / Fig. 9: the target network replaced every gradient step (the DQN scripts' default) in every variant
+    "dqn-a4": Grid(("DQN", "DQN + DouBel (lam 0.05)", "DQN + DouBel (lam 0.1)", "DQN + DouBel (lam 0.2)"),
+                   ("MinAtar/Breakout-v1", "MinAtar/SpaceInvaders-v1", "LunarLander-v3"), (1, 2, 3), 100_000,
+                   common_flags=("--checkpoint-every", "10000")),
     # tests: two DQN variants on CartPole, a few hundred steps
     "tiny": Grid(("DQN", "DQN + DouBel"), ("CartPole-v1",), (1, 2), 300,
                  common_flags=("--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "1",
