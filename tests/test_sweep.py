@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -22,6 +23,9 @@ ROOT = Path(__file__).resolve().parent.parent
 SWEEP = ROOT / "benchmarks" / "sweep.py"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import sweep  # noqa: E402
+import sweep_grids  # noqa: E402
+import sweep_report  # noqa: E402
+import sweep_runner  # noqa: E402
 
 
 def run_sweep(*args, timeout=300):
@@ -113,15 +117,15 @@ def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_stud
     assert p.stdout.startswith("# grid walker-must: 5 jobs"), p.stdout
     # the command the report prints for an own grid rebuilds it
     args = sweep.Args(grid="walker-must", variants=("SAC (T10)",), envs=("Hopper-v4",), seeds=(4,), total_timesteps=900)
-    name, grid, flags = sweep.selected_grid(args)
+    name, grid, flags = sweep_grids.selected_grid(args)
     p = run_sweep(*shlex.split(flags), "--dry-run", "--raw-dir", tmp_path / "raw")
     assert name == "custom-900steps" and p.stdout.startswith("# grid custom-900steps: 1 jobs"), (flags, p.stderr)
     assert "--seed 4 --total-timesteps 900 --threads 1 --target-every 10" in p.stdout
-    assert grid.note == "" and sweep.GRIDS["walker-must"].note  # the named grid's note is about its own runs
+    assert grid.note == "" and sweep_grids.GRIDS["walker-must"].note  # the named grid's note is about its own runs
     # script flags: --overrides crossed with every variant, --flags added to every run; the report's command rebuilds it
     args = sweep.Args(grid="walker-must", variants=("DouBel", "DouBel (NB)"), envs=("Hopper-v4",), seeds=(1,),
                       overrides=("lam=0.05", "lam=0.2,tau=0.01"), flags="checkpoint-every=10000,save-model")
-    name, grid, flags = sweep.selected_grid(args)
+    name, grid, flags = sweep_grids.selected_grid(args)
     p = run_sweep(*shlex.split(flags), "--dry-run", "--raw-dir", tmp_path / "raw")
     jobs = [line for line in p.stdout.splitlines() if line.startswith("todo")]
     assert p.returncode == 0 and len(jobs) == 4, p.stdout + p.stderr
@@ -163,8 +167,8 @@ def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_repor
         children.append(cmd)
         return SimpleNamespace(returncode=0, stdout="report: x", stderr="")
 
-    monkeypatch.setattr(sweep, "run_local", fake_run_local)
-    monkeypatch.setattr(sweep.subprocess, "run", fake_run)
+    monkeypatch.setattr(sweep_runner, "run_local", fake_run_local)
+    monkeypatch.setattr(subprocess, "run", fake_run)
     monkeypatch.setattr(sys, "argv", ["sweep.py", "--grid", "hopper-should", "lam-sweep", "--workers", "2",
                                       "--raw-dir", str(tmp_path / "raw"), "--out-md", str(tmp_path / "se.md")])
     assert sweep.main() == 0
@@ -173,8 +177,8 @@ def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_repor
                                           ["--grid", "lam-sweep", "--only-report"]]
     # submitit: the second grid's uncommitted script stops the runner before the first grid's array is submitted
     submitted = []
-    monkeypatch.setattr(sweep, "script_state", lambda script: "uncommitted" if script == "sac_bc.py" else "ok")
-    monkeypatch.setattr(sweep, "make_executor", lambda *a: submitted.append(a))
+    monkeypatch.setattr(sweep_runner, "script_state", lambda script: "uncommitted" if script == "sac_bc.py" else "ok")
+    monkeypatch.setattr(sweep_runner, "make_executor", lambda *a: submitted.append(a))
     monkeypatch.setattr(sys, "argv", ["sweep.py", "--grid", "hopper-should", "walker-must", "--launcher",
                                       "submitit-local", "--raw-dir", str(tmp_path / "raw2")])
     with pytest.raises(SystemExit) as e:
@@ -203,7 +207,7 @@ def test_prepare_resumes_from_checkpoint_only_when_the_script_can(tmp_path):
         (folder / "runs" / "Env__x__1__123").mkdir(parents=True)
         (folder / "runs" / "Env__x__1__123" / "checkpoint.pt").write_bytes(b"x")
         job = {"script": str(script), "argv": ["--env-id", "Env", "--seed", "1"], "folder": str(folder)}
-        cmd, resumed = sweep.prepare(job)
+        cmd, resumed = sweep_runner.prepare(job)
         assert resumed == expect_resume
         if expect_resume:
             assert cmd[1:] == [str(script), "--resume", "runs/Env__x__1__123", "--env-id", "Env", "--seed", "1"]
@@ -213,7 +217,7 @@ def test_prepare_resumes_from_checkpoint_only_when_the_script_can(tmp_path):
     # a run that failed is redone from scratch, even with a checkpoint
     folder = tmp_path / "resumable" / "seed1"
     (folder / "failed.json").write_text("{}")
-    cmd, resumed = sweep.prepare({"script": str(resumable), "argv": [], "folder": str(folder)})
+    cmd, resumed = sweep_runner.prepare({"script": str(resumable), "argv": [], "folder": str(folder)})
     assert not resumed and not (folder / "runs").exists() and not (folder / "failed.json").exists()
 
 
@@ -282,8 +286,8 @@ def test_a_script_stopped_by_a_signal_is_interrupted_not_failed_and_resumes(tmp_
         proc = subprocess.Popen([sys.executable, str(SWEEP), *map(str, tiny_args(
             tmp_path, "--seeds", "1", "--total-timesteps", "20000", "--no-report"))], cwd=ROOT, env=env, stdout=log,
             stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    grid = sweep.replace(sweep.GRIDS["tiny"], total_timesteps=20000)
-    job = sweep.list_jobs("tiny-20000steps", grid, tmp_path / "raw", seeds=(1,))[0]  # DQN, the first to run
+    grid = replace(sweep_grids.GRIDS["tiny"], total_timesteps=20000)
+    job = sweep_grids.list_jobs("tiny-20000steps", grid, tmp_path / "raw", seeds=(1,))[0]  # DQN, the first to run
     folder = Path(job["folder"])
     deadline = time.time() + 120
     while not ((folder / "stdout.log").exists() and "run: " in (folder / "stdout.log").read_text()):
@@ -303,16 +307,16 @@ def test_a_script_stopped_by_a_signal_is_interrupted_not_failed_and_resumes(tmp_
     assert json.loads((folder / "attempts.json").read_text())[0]["rc"] == 128 + signal.SIGTERM, out.read_text()
     assert not (folder / "failed.json").exists() and not (folder / "result.json").exists()
     assert list(folder.glob("runs/*/checkpoint.pt")), out.read_text()  # written on the first signal
-    cmd, resumed = sweep.prepare(job)
+    cmd, resumed = sweep_runner.prepare(job)
     assert resumed and "--resume" in cmd
 
 
 def test_submitit_job_whose_script_a_signal_stopped_is_not_failed(tmp_path, monkeypatch):
     """On SLURM the signal reaches the script too; when submitit's own handler does not requeue the job, the job
     ends with an error that says the run is resumable, and leaves no failed.json."""
-    monkeypatch.setattr(sweep, "INTERRUPT_WAIT_S", 0)
+    monkeypatch.setattr(sweep_runner, "INTERRUPT_WAIT_S", 0)
     folder, job = fake_job(tmp_path)
-    job_obj = sweep.submitit_job_class()()
+    job_obj = sweep_runner.submitit_job_class()()
 
     def kill_the_script():
         deadline = time.time() + 60
@@ -327,7 +331,7 @@ def test_submitit_job_whose_script_a_signal_stopped_is_not_failed(tmp_path, monk
         job_obj(job)
     assert (folder / "runs" / "r" / "checkpoint.pt").exists() and not (folder / "failed.json").exists()
     assert json.loads((folder / "attempts.json").read_text())[0]["rc"] == 143
-    assert sweep.prepare(job)[1]  # the next submission resumes it
+    assert sweep_runner.prepare(job)[1]  # the next submission resumes it
 
 
 def test_slurm_dry_run_says_what_it_submits_and_a_queued_array_is_not_submitted_twice(tmp_path, monkeypatch):
@@ -349,15 +353,15 @@ def test_slurm_dry_run_says_what_it_submits_and_a_queued_array_is_not_submitted_
         (bin_dir / name).write_text(f"#!/bin/sh\n{body}\n")
         (bin_dir / name).chmod(0o755)
     monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
-    submitted, make_executor = [], sweep.make_executor
-    monkeypatch.setattr(sweep, "make_executor", lambda *a: submitted.append(a))
+    submitted, make_executor = [], sweep_runner.make_executor
+    monkeypatch.setattr(sweep_runner, "make_executor", lambda *a: submitted.append(a))
     monkeypatch.setattr(sys, "argv", ["sweep.py", *map(str, tiny_args(tmp_path, "--launcher", "slurm"))])
     with pytest.raises(SystemExit) as e:
         sweep.main()
     assert e.value.code == 2 and submitted == []
     assert "-n sweep-tiny-" in (tmp_path / "squeue.args").read_text()  # the grid's name, with a hash of its flags
     a, b = (sweep.Args(grid="tiny", raw_dir=str(tmp_path / d)) for d in "ab")  # two studies: two names
-    assert sweep.job_name(a) != sweep.job_name(b) and sweep.job_name(a).startswith("sweep-tiny-")
+    assert sweep_runner.job_name(a) != sweep_runner.job_name(b) and sweep_runner.job_name(a).startswith("sweep-tiny-")
     # what the executor is given (submitit builds it against the fake srun)
     args = sweep.Args(grid="tiny", slurm_partition="cpu", slurm_extra=("account=me",), slurm_setup=("module load x",),
                       submitit_dir=str(tmp_path / "submitit"))
@@ -387,7 +391,7 @@ def fake_run(raw, grid, variant, seed, evals, bellman, total=100_000):
     """A finished job folder, as the runner leaves it, with TensorBoard scalars we choose."""
     from torch.utils.tensorboard import SummaryWriter
 
-    (job,) = [j for j in sweep.list_jobs(grid, sweep.GRIDS[grid], raw) if j["variant"] == variant
+    (job,) = [j for j in sweep_grids.list_jobs(grid, sweep_grids.GRIDS[grid], raw) if j["variant"] == variant
               and j["seed"] == seed]  # a variant with its override, e.g. "DouBel (H3) --lam 0.01"
     folder = Path(job["folder"])
     writer = SummaryWriter(str(folder / "runs" / f"run{seed}"))
@@ -417,17 +421,17 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     fake_run(raw, "lam-sweep", "DouBel (H3) --lam 0.01", 1, [50.0, 900.0], [1.0])
     fake_run(raw, "hopper-should", "SAC", 1, [50.0, 70.0], [1.0], total=40_000)  # a grid with no finished run
     # SAC seed 1 was restarted afresh under blob bbb (aaa's partial run deleted), then resumed under ccc
-    (job,) = [j for j in sweep.list_jobs("walker-must", sweep.GRIDS["walker-must"], raw)
+    (job,) = [j for j in sweep_grids.list_jobs("walker-must", sweep_grids.GRIDS["walker-must"], raw)
               if j["variant"] == "SAC" and j["seed"] == 1]
     attempts = [{"resumed": r, "script_blob": b * 14, "script_last_commit": b[0] * 7, "wall_s": 60.0}
                 for r, b in ((False, "aaa"), (False, "bbb"), (True, "ccc"))]
     result = json.loads((Path(job["folder"]) / "result.json").read_text())
     (Path(job["folder"]) / "result.json").write_text(json.dumps(dict(result, attempts=attempts)))
-    (job,) = [j for j in sweep.list_jobs("walker-must", sweep.GRIDS["walker-must"], raw)
+    (job,) = [j for j in sweep_grids.list_jobs("walker-must", sweep_grids.GRIDS["walker-must"], raw)
               if j["variant"] == "DouBel (NB)" and j["seed"] == 1]
     (Path(job["folder"]) / "result.json").unlink()
     (Path(job["folder"]) / "attempts.json").write_text(json.dumps([{"resumed": False, "wall_s": 600.0, "rc": 143}]))
-    (job,) = sweep.list_jobs("hopper-should", sweep.GRIDS["hopper-should"], raw)[:1]
+    (job,) = sweep_grids.list_jobs("hopper-should", sweep_grids.GRIDS["hopper-should"], raw)[:1]
     (Path(job["folder"]) / "result.json").unlink()
     out = tmp_path / "se.md"
     p = run_sweep("--grid", "walker-must", "--only-report", "--raw-dir", raw, "--out-md", out)
@@ -503,7 +507,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
 def test_a_claimed_ordering_says_where_the_papers_own_difference_is_not_significant():
     def returns(env):
         labels = ("SAC", "SAC (T10)", "DouBel", "DouBel (NB)")
-        return {(a, b): ev for a, b, what, ev in sweep.claims_for(env, labels) if what == "return"}
+        return {(a, b): ev for a, b, what, ev in sweep_report.claims_for(env, labels) if what == "return"}
 
     # Ant: SAC 3323 ± 334 > DouBel 2978 ± 408: 345 apart, half-width hypot(334, 408) = 527: not significant
     ant = returns("Ant-v4")
@@ -550,9 +554,9 @@ def test_submitit_checkpoint_stops_the_script_and_the_requeued_job_resumes(tmp_p
     import submitit
 
     folder, job = fake_job(tmp_path)
-    job_obj = sweep.submitit_job_class()()
+    job_obj = sweep_runner.submitit_job_class()()
     assert isinstance(job_obj, submitit.helpers.Checkpointable)
-    attempt = sweep.Attempt(job)
+    attempt = sweep_runner.Attempt(job)
     assert attempt.start() and not attempt.resumed
     job_obj.attempt = attempt  # as __call__ leaves it while the script runs
     deadline = time.time() + 60
@@ -579,8 +583,8 @@ def test_a_script_that_failed_just_before_a_stop_is_failed_and_its_job_not_reque
     folder = tmp_path / "raw" / "seed1"
     job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": [],
            "folder": str(folder)}
-    job_obj = sweep.submitit_job_class()()
-    attempt = sweep.Attempt(job)
+    job_obj = sweep_runner.submitit_job_class()()
+    attempt = sweep_runner.Attempt(job)
     assert attempt.start()
     os.waitid(os.P_PID, attempt.proc.pid, os.WEXITED | os.WNOWAIT)  # it has exited; nobody has reaped it yet
     job_obj.attempt = attempt  # as __call__ leaves it while the script runs
@@ -596,7 +600,7 @@ def test_a_script_killed_by_sigkill_from_outside_is_a_failure(tmp_path):
     """SIGKILL from outside the runner is the out-of-memory killer: resuming would meet it again, so the run fails
     (failed.json, the next invocation starts afresh) and the runner says what it may be."""
     folder, job = fake_job(tmp_path)
-    attempt = sweep.Attempt(job)
+    attempt = sweep_runner.Attempt(job)
     assert attempt.start()
     deadline = time.time() + 60
     while not (folder / "started").exists() and time.time() < deadline:
@@ -618,11 +622,11 @@ def test_an_attempt_whose_runner_was_killed_is_closed_with_its_last_write(tmp_pa
     (folder / "stdout.log").write_text("step=5000")
     os.utime(folder / "stdout.log", (start + 590, start + 590))
     os.utime(folder / "attempts.json", (start + 5000, start + 5000))  # the journal itself does not count
-    attempts = sweep.load_attempts(folder, sweep.last_write(folder))
+    attempts = sweep_runner.load_attempts(folder, sweep_runner.last_write(folder))
     assert attempts[0]["rc"] is None and attempts[0]["end_estimated"] is True
     assert attempts[0]["wall_s"] == 600.0 and attempts[0]["end"] == "2026-12-15 01:10:00 UTC"
-    assert sweep.run_wall_s(attempts + [{"resumed": True, "wall_s": 100.0}]) == 700.0
-    assert "rc" not in sweep.load_attempts(folder)[0]  # without a last write (reading only): left as it is
+    assert sweep_runner.run_wall_s(attempts + [{"resumed": True, "wall_s": 100.0}]) == 700.0
+    assert "rc" not in sweep_runner.load_attempts(folder)[0]  # without a last write (reading only): left as it is
 
 
 def test_the_committed_study_page_is_what_its_committed_runs_give(tmp_path):
@@ -660,7 +664,7 @@ def test_attempts_in_a_dirty_checkout_are_checked_against_their_commits_script()
                {"script": "sac.py", "variant": "SAC", "seed": 4, "attempts": [{"commit": f"{head}+dirty",
                                                                                 "script_blob": "0" * 40},
                                                                                {"commit": head, "script_blob": blob}]}]
-    assert sweep.dirty_scripts_line(results).endswith(
+    assert sweep_report.dirty_scripts_line(results).endswith(
         "is that commit's version in 1 of 3 such attempts; it differs in SAC seed 2; 1 not checkable here (commit or "
         "blob missing))")
 
@@ -677,7 +681,7 @@ def test_commit_takes_the_run_and_any_finished_run_left_uncommitted(tmp_path, mo
     monkeypatch.setenv("GIT_AUTHOR_EMAIL", "t@t")
     monkeypatch.setenv("GIT_COMMITTER_NAME", "t")
     monkeypatch.setenv("GIT_COMMITTER_EMAIL", "t@t")
-    monkeypatch.setattr(sweep, "ROOT", tmp_path)
+    monkeypatch.setattr(sweep_runner, "ROOT", tmp_path)
     raw = tmp_path / "raw"
     folders = [raw / "g" / "V" / "E" / f"seed{k}" for k in (1, 2, 3)]
     for folder in folders:
@@ -690,7 +694,7 @@ def test_commit_takes_the_run_and_any_finished_run_left_uncommitted(tmp_path, mo
     (tmp_path / "page.md").write_text("page")
     monkeypatch.chdir(tmp_path)  # a relative --raw-dir, as the study's, and the job's folder absolute, as the runner's
     args = SimpleNamespace(raw_dir="raw", out_md="page.md")
-    sweep.commit_run(args, {"folder": str(folders[0]), "grid": "g", "variant": "V", "env": "E", "seed": 1})
+    sweep_runner.commit_run(args, {"folder": str(folders[0]), "grid": "g", "variant": "V", "env": "E", "seed": 1})
     assert sorted(git("ls-files").split()) == sorted(
         ["page.md"] + [f"raw/g/V/E/seed{k}/{f}" for k in (1, 2)
                        for f in ("attempts.json", "result.json", "runs/r/events.out.tfevents.1")])

@@ -1,0 +1,673 @@
+"""The sweep's report: benchmarks/results/sample_efficiency.md and its PNGs, from the finished runs' TensorBoard
+logs (statistics, the tables per grid and environment, the paper's orderings, the figures, every run's
+provenance). write_report is what benchmarks/sweep.py calls after each finished run and with --only-report."""
+
+import calendar
+import json
+import math
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+from common import provenance, read_scalars
+from sweep_grids import (
+    GRID_FLAGS,
+    GRIDS,
+    OUT_MD,
+    PAPER_TABLE2,
+    RAW_DIR,
+    STUDY_GRIDS,
+    TABLE2_COLUMNS,
+    VARIANT_NOTES,
+    VARIANTS,
+    list_jobs,
+    slug,
+)
+from sweep_runner import ROOT, TIME_FORMAT, job_done, load_attempts, made_attempts, run_wall_s
+
+
+def mean_ci(x):
+    """Mean and half-width of the 95% Student-t CI of the mean (nan with fewer than 2 values)."""
+    from scipy import stats
+
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) == 0:
+        return float("nan"), float("nan")
+    if len(x) < 2:
+        return float(x.mean()), float("nan")
+    return float(x.mean()), float(stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def diff_ci(a, b):
+    """95% CI of mean(a) - mean(b), Welch's t (unequal variances); None with fewer than 2 values on a side."""
+    from scipy import stats
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if len(a) < 2 or len(b) < 2:
+        return None
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    d = a.mean() - b.mean()
+    se = math.sqrt(va + vb)
+    if se == 0:
+        return d, d, d
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    h = stats.t.ppf(0.975, dof) * se
+    return d, d - h, d + h
+
+
+def iqm_ci(x, reps=2000):
+    """Interquartile mean and its 95% percentile-bootstrap CI, by rliable (fixed seed: the report is reproducible)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) < 2:
+        return (float(x.mean()) if len(x) else float("nan")), float("nan"), float("nan")
+    np.random.seed(0)
+    point, interval = rly.get_interval_estimates({"v": x.reshape(-1, 1)},
+                                                 lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps)
+    return float(point["v"][0]), float(interval["v"][0, 0]), float(interval["v"][1, 0])
+
+
+def job_scalars(folder):
+    """The scalars of the job folder's run (read_scalars: honours purge_step of resumed runs)."""
+    runs = Path(folder) / "runs"
+    scalars = {}
+    for d in sorted(p for p in runs.iterdir() if p.is_dir()) if runs.exists() else []:
+        scalars.update(read_scalars(d))  # one run folder per job (a from-scratch restart deletes the old one)
+    return scalars
+
+
+def load_run(job):
+    """The finished job's result.json and its scalars."""
+    folder = Path(job["folder"])
+    return json.loads((folder / "result.json").read_text()), job_scalars(folder)
+
+
+def final_eval(scalars):
+    """(step, value) of eval/episodic_return at its last logged step, or None."""
+    pts = scalars.get("eval/episodic_return", [])
+    return pts[-1] if pts else None
+
+
+def late_return(scalars, budget, frac=0.2):
+    """(mean of eval/episodic_return over the evaluations at steps >= (1 - frac) x budget, how many), or None when
+    the run has none there (a run that diverged before): for a 100K-step run evaluated every 10K, the 80K, 90K and
+    100K evaluations."""
+    vals = [v for s, v in scalars.get("eval/episodic_return", []) if s >= (1 - frac) * budget]
+    return (float(np.mean(vals)), len(vals)) if vals else None
+
+
+def curve_band(runs, tag):
+    """Steps common to every run, with mean and 95% t half-width per step."""
+    from scipy import stats
+
+    series = [dict(r[2].get(tag, [])) for r in runs]  # r = (job, result, scalars)
+    steps = sorted(set.intersection(*(set(s) for s in series))) if series else []
+    if not steps:
+        return None
+    y = np.array([[s[k] for k in steps] for s in series], dtype=np.float64)
+    m = y.mean(0)
+    h = stats.t.ppf(0.975, len(y) - 1) * y.std(0, ddof=1) / math.sqrt(len(y)) if len(y) > 1 else np.zeros_like(m)
+    return np.array(steps), m, h
+
+
+def table2_cell(env, variant):
+    base = env.split("-")[0]
+    row = PAPER_TABLE2.get(base)
+    if row is None or variant not in TABLE2_COLUMNS:
+        return "-"
+    return row[TABLE2_COLUMNS.index(variant)]
+
+
+def num(x, digits=0):
+    """x rounded for a table, never "-0"."""
+    return f"{round(x, digits) + 0.0:.{digits}f}"
+
+
+def fmt(m, h, digits=0):
+    if not np.isfinite(m):
+        return "-"
+    return f"{num(m, digits)} ± {num(h, digits)}" if np.isfinite(h) else f"{num(m, digits)} (n=1)"
+
+
+def no_value(has_runs, thing):
+    """What an empty side of a claim lacks: a finished run, or `thing` in its finished runs."""
+    return f"(no {thing})" if has_runs else "(no finished run)"
+
+
+def fmt_n(vals, none="(no finished run)"):
+    """mean ± CI (n=N) of a list; fmt already says (n=1) where there is no CI; `none` for an empty list."""
+    if len(vals) == 0:
+        return none
+    s = fmt(*mean_ci(vals))
+    return s if "(n=" in s else f"{s} (n={len(vals)})"
+
+
+def late_bellman(scalars, frac=0.5):
+    """log10 of the median squared Bellman error over the last `frac` of the run's logged steps."""
+    pts = scalars.get("losses/bellman_error", [])
+    if not pts:
+        return None
+    last = pts[-1][0]
+    vals = [v for s, v in pts if s >= (1 - frac) * last]
+    med = float(np.median(vals))
+    return math.log10(med) if med > 0 and np.isfinite(med) else (float("inf") if not np.isfinite(med) else None)
+
+
+# (a, b, what, paper's evidence): the paper claims mean(a) > mean(b) for the quantity
+# Pairs whose order the paper reports. For the pairs in Table 2 the claimed direction is that of the paper's means for
+# the same environment (e.g. on Hopper its SAC beats its DouBel), and the evidence says where the paper's own
+# difference is not significant (on Ant, its SAC above its DouBel); the others hold for every environment.
+TABLE2_PAIRS = [("DouBel", "SAC (T10)"), ("DouBel", "SAC"), ("DouBel (NB)", "SAC"), ("SAC", "SAC (T10)")]
+OTHER_CLAIMS = [
+    ("DouBel", "SAC + BC (T10)", "return", "App. A.2 / Fig. 7: the model losses do not stabilise FQE at a target "
+     "update of 10 the way DouBel does"),
+    ("SAC (T10)", "DouBel", "bellman", "Fig. 4 / Sec. 6.2: with the fast target the Bellman error of SAC (T10) blows "
+     "up, DouBel's remains a lot more contained"),
+    # App. A.3 / Fig. 8 (the lam sweep) states one ordering ("0.05 slightly outperforming" 0.1) and describes the two
+    # ends in words, not as final returns; those two are our reading of it, tested on the final return like the rest
+    ("DouBel (H3) --lam 0.05", "DouBel (H3) --lam 0.1", "return", "App. A.3 / Fig. 8: \"the value of 0.05 slightly "
+     "outperforming the value of lambda = 0.1\" (0.05, 0.1 and 0.2 \"perform rather similarly\")"),
+    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.01", "return", "our reading of App. A.3 / Fig. 8, which states no "
+     "final-return ordering here: with lam 0.01 \"SAC shows signs of instability\" (as lam goes to 0 DouBel becomes "
+     "SAC (T10)); the sharp drops in return it names are on Ant-v4"),
+    ("DouBel (H3) --lam 0.1", "DouBel (H3) --lam 0.5", "return", "our reading of App. A.3 / Fig. 8, which states no "
+     "final-return ordering here: with lam 0.5 and 1.0 \"learning becomes slow\" (no sharp drops)"),
+]
+
+
+def claims_for(env, labels):
+    """(a, b, quantity, the paper's evidence) for each claim 'a > b' whose two variants are in the grid."""
+    base = env.split("-")[0]
+    out = []
+    for a, b in TABLE2_PAIRS:
+        if base in PAPER_TABLE2 and a in labels and b in labels:
+            pa, pb = (PAPER_TABLE2[base][TABLE2_COLUMNS.index(v)] for v in (a, b))
+            (ma, ha), (mb, hb) = ((float(x) for x in cell.split(" ± ")) for cell in (pa, pb))
+            if ma < mb:
+                a, b, pa, pb = b, a, pb, pa
+            # the paper's difference and its 95% half-width from the two CIs (normal approximation, 20 runs each)
+            d, h = abs(ma - mb), math.hypot(ha, hb)
+            weak = (f"; the paper's own difference, {num(d)} ± {num(h)} (from its two CIs), is not significant"
+                    if d <= h else "")
+            out.append((a, b, "return", f"Table 2 ({base}, 500K steps): {a} {pa} vs {b} {pb}{weak}"))
+    return out + [c for c in OTHER_CLAIMS if c[0] in labels and c[1] in labels]
+
+
+def verdict(ci, claim_gt=True):
+    if ci is None:
+        return "undecided (fewer than 2 runs on a side)"
+    d, lo, hi = ci
+    if lo > 0:
+        return "**holds**" if claim_gt else "**does not hold**"
+    if hi < 0:
+        return "**does not hold** (the opposite is significant)"
+    return "undecided (the 95% CI of the difference contains 0)"
+
+
+def progress_lines(grid, todo):
+    """Report lines for the runs started and not finished: how far each got, and in how long."""
+    out = []
+    started = [j for j in todo if list(Path(j["folder"]).glob("runs/*/events.out.tfevents.*"))]
+    if started:
+        out += ["Runs started and not finished (in progress, or interrupted: the next invocation resumes them "
+                "from their checkpoint when one was written):", ""]
+    for j in started:
+        sc = job_scalars(j["folder"])
+        step = max((pts[-1][0] for pts in sc.values() if pts), default=0)
+        ev = final_eval(sc)
+        attempts = load_attempts(j["folder"])
+        spent = sum(a.get("wall_s", 0.0) for a in made_attempts(attempts))
+        last = attempts[-1] if attempts else {}
+        if last and "rc" not in last:  # running now
+            spent += time.time() - calendar.timegm(time.strptime(last["start"], TIME_FORMAT))
+        out.append(f"- {j['variant']} {j['env']} seed {j['seed']}: logged up to step {step:,} of "
+                     f"{grid.total_timesteps:,} after {spent / 60:.0f} min"
+                     + (f"; last evaluation {ev[1]:.0f} at step {ev[0]:,}" if ev else "")
+                     + f" ({len(attempts)} attempt(s))")
+    if started:
+        out.append("")
+    return out
+
+
+def bellman_table(labels, runs_per_label, total):
+    """Every variant's squared Bellman error: each run's median and largest value over its second half, and its
+    largest value over the whole run with the step it was logged at."""
+    out = ["`losses/bellman_error` (every `--log-every` steps, on the training batch: the mean over the two "
+           "critics of each one's squared soft Bellman residual, r + gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), "
+           "the critic bootstrapping on itself, no target network), every variant. The second half of a run is its "
+           "logged steps from half of its "
+           f"last logged step on (steps >= {total // 2:,} of a {total:,}-step run). A largest value far above the "
+           "second half's is a transient (its step says when), not a lasting divergence.", "",
+           "| variant | runs | second half: geometric mean over runs of each run's median | per seed: median, "
+           "second half | per seed: largest, second half | per seed: largest over the run (at step) |",
+           "|---|---|---|---|---|---|"]
+    for lab, rs in zip(labels, runs_per_label):
+        per = []
+        for r in rs:
+            pts, median = r[2].get("losses/bellman_error", []), late_bellman(r[2])
+            if median is None:
+                continue
+            late = max(v for s, v in pts if s >= 0.5 * pts[-1][0])
+            peak = max(pts, key=lambda p: p[1])  # the first step holding the largest value
+            per.append((r[0]["seed"], median, late, peak))
+        if not per:
+            continue
+        per.sort(key=lambda t: t[0])
+        out.append(f"| {lab} | {len(per)} | {10 ** np.mean([t[1] for t in per]):.3g} | "
+                   + ", ".join(f"{seed}: {10 ** m:.3g}" for seed, m, _, _ in per) + " | "
+                   + ", ".join(f"{seed}: {late:.3g}" for seed, _, late, _ in per) + " | "
+                   + ", ".join(f"{seed}: {v:.3g} ({s:,})" for seed, _, _, (s, v) in per) + " |")
+    return out + [""] if len(out) > 4 else []
+
+
+def dirty_scripts_line(results):
+    """For the attempts made in a checkout with uncommitted changes (+dirty): did the script that ran (its git blob)
+    equal the script of the commit named? Returns the sentence for the report."""
+    same, other, unknown = 0, [], 0
+    for result in results:
+        for a in made_attempts(result.get("attempts", [])):
+            commit = a.get("commit", "")
+            if not commit.endswith("+dirty"):
+                continue
+            try:
+                p = subprocess.run(["git", "rev-parse", f"{commit[:-6]}:{result.get('script', '?')}"], cwd=ROOT,
+                                   capture_output=True, text=True)
+            except OSError:  # no git here
+                p = None
+            if p is None or p.returncode != 0 or "script_blob" not in a:
+                unknown += 1
+            elif p.stdout.strip() == a["script_blob"]:
+                same += 1
+            else:
+                other.append(f"{result.get('variant')} seed {result.get('seed')}")
+    return (f" (+dirty: other files of the checkout had uncommitted changes; the script that ran, by its git blob, "
+            f"is that commit's version in {same} of {same + len(other) + unknown} such attempts"
+            + (f"; it differs in {', '.join(other)}" if other else "")
+            + (f"; {unknown} not checkable here (commit or blob missing)" if unknown else "") + ")")
+
+
+def provenance_lines(runs):
+    """Every finished run: its attempts, whether it resumed from a checkpoint, the script versions it ran under."""
+    crossed = []
+    out = ["<details><summary>Every finished run: attempts, script versions, wall time</summary>", "",
+           "A stopped run resumes from its checkpoint, exactly (resumed), or starts afresh when it had none (the "
+           "partial run is deleted). The script versions (git blobs) are those of the attempts the run's steps come "
+           "from; a second one is marked ✱ (the run was resumed under a newer script), and `git diff` of the last "
+           "commits in brackets shows what changed in the script between them.", "",
+           "| variant | env | seed | final return | attempts (resumed) | script versions (last commit) | wall min |",
+           "|---|---|---|---|---|---|---|"]
+    for (env, lab), rs in runs.items():
+        for job, result, scalars in sorted(rs, key=lambda r: r[0]["seed"]):
+            attempts = result.get("attempts", [])
+            made = made_attempts(attempts)  # the attempts whose steps the run holds (earlier ones were deleted)
+            blobs = list(dict.fromkeys(a.get("script_blob", "?")[:7] for a in made))
+            commits = list(dict.fromkeys(a.get("script_last_commit", "?") for a in made))
+            if len(blobs) > 1:
+                crossed.append(f"{lab} {env} seed {job['seed']}")
+            fe = final_eval(scalars)
+            wall = run_wall_s(attempts) if attempts else result.get("wall_s", 0.0)
+            out.append(f"| {lab} | {env} | {job['seed']} | {num(fe[1]) if fe else '-'} | {len(attempts) or 1} "
+                       f"({sum(bool(a.get('resumed')) for a in attempts)}) | "
+                       + (", ".join(f"`{b}`" + (" ✱" if i else "") for i, b in enumerate(blobs)) or "-")
+                       + f" ({', '.join(commits) or '-'}) | {wall / 60:.1f} |")
+    out += ["", (f"Resumed under a newer script version: {', '.join(crossed)}." if crossed else
+                 "No run was resumed under another script version."), "", "</details>", ""]
+    return out
+
+
+def summary_lines(env, labels, finals, verdicts, budget):
+    """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
+    groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
+              "cannot be tested yet (fewer than 2 runs on a side)": []}
+    for claim, ci in verdicts:
+        key = list(groups)[3 if ci is None else 0 if ci[1] > 0 else 1 if ci[2] < 0 else 2]
+        groups[key].append(claim)
+    seeds = ", ".join(f"{lab} {len(finals[lab])}" for lab in labels)
+    out = [f"**In short** ({env}; finished runs per variant: {seeds})."]
+    if verdicts:
+        bellman = any("Bellman" in claim for claim, _ in verdicts)
+        out[0] += (f" Of the paper's {len(verdicts)} orderings between these variants, on the final return"
+                   + (" (Table 2's statistic) and the Bellman error" if bellman else "") + ": "
+                   + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()
+                               if c or k != list(groups)[3]) + ".")
+    paper_mean = {lab: float(table2_cell(env, lab).split()[0]) for lab in labels if table2_cell(env, lab) != "-"}
+    pct = [f"{lab} {100 * np.mean(finals[lab]) / paper_mean[lab]:.0f}%" for lab in labels
+           if finals[lab] and paper_mean.get(lab, 0) > 0]
+    if pct:
+        out[0] += (" Mean final return as a share of the paper's Table 2 mean at 500K steps: " + ", ".join(pct)
+                   + f" (at {budget:,} steps, {budget / 500_000:.0%} of the paper's budget).")
+    return out + [""]
+
+
+def dir_flags(args):
+    """The --raw-dir / --out-md flags that reproduce this report's folders (none for the defaults)."""
+    flags = []
+    for flag, value, default in (("--raw-dir", args.raw_dir, RAW_DIR), ("--out-md", args.out_md, OUT_MD)):
+        if Path(value).resolve() != (ROOT / default).resolve():
+            rel = Path(value).resolve()
+            flags.append(f"{flag} {rel.relative_to(ROOT) if rel.is_relative_to(ROOT) else rel}")
+    return (" " + " ".join(flags)) if flags else ""
+
+
+def report_grids(args):
+    """The grids the page covers: the study grids with a finished run (the only files the runner commits, so a clone
+    rebuilds the same page), or the grid asked for alone (also when no study grid has a finished run yet, e.g.
+    --only-report of a study not started)."""
+    if args.grid not in STUDY_GRIDS:
+        return [args.grid]
+    return [g for g in STUDY_GRIDS if any((Path(args.raw_dir) / g).glob("*/*/seed*/result.json"))] or [args.grid]
+
+
+def header_lines(args, command, rewritten, dirs):
+    """The page's title and what every grid shares: how the runs were made, when and by what the page was written."""
+    return [
+        "# Sample efficiency of SAC with a fast target, with and without DouBel (Table 2, Fig. 4, Fig. 6, App. A)",
+        "",
+        "Written by `benchmarks/sweep.py` from the TensorBoard logs of the runs under "
+        f"`{args.raw_dir}` (regenerated after every finished run). Every run uses its script's defaults (the "
+        "paper's Table 3 settings: 2x256 critics and actor, Adam 3e-4, batch 256, 10K random steps, one gradient "
+        "step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps) and its variant's "
+        "flags (the table under each grid's heading); only the budget differs from the paper.",
+        "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
+        "so they are not expected to match; the orderings are what is compared.**",
+        "",
+        (f"- runs made by `python benchmarks/sweep.py --grid <grid>{dirs}` (resumable; each run's exact command is "
+         f"in its `result.json`); this page rewritten by `{command}`" if rewritten
+         else f"- command: `{command}`"),
+        f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on top of HEAD "
+        f"`{provenance()['commit']}` (the runner commits the page after it writes it)",
+        "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
+        "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
+        "100K-step run without a single gradient step.",
+        "- A run whose values stop being finite ends with the scripts' exit code 3 (diverged); the runner records "
+        "it as finished (`\"diverged\": true` in its `result.json`) and the tables mark it †; its final return "
+        "is its last evaluation before it diverged (which flatters the diverged variant).",
+        "",
+    ]
+
+
+def grid_runs_lines(grid, runs):
+    """Where and how a grid's finished runs (runs: (env, variant) -> [(job, result, scalars)]) were made: commits,
+    machines, wall times, the command, and the variants' scripts and flags."""
+    commits = sorted({a.get("commit", "?") for rs in runs.values() for r in rs
+                      for a in (made_attempts(r[1]["attempts"]) if r[1].get("attempts") else [r[1]])})
+    machines = sorted({r[1]["machine"] for rs in runs.values() for r in rs})
+    walls = [run_wall_s(r[1]["attempts"]) if "attempts" in r[1] else r[1]["wall_s"] for rs in runs.values()
+             for r in rs]
+    dirty = dirty_scripts_line([r[1] for rs in runs.values() for r in rs]) if any(
+        c.endswith("+dirty") for c in commits) else ""
+    return [f"- runs made at commit(s): {', '.join(f'`{c}`' for c in commits)}{dirty}",
+            f"- machine(s): {'; '.join(machines)}; one torch thread per run",
+            f"- wall time per run: median {np.median(walls) / 60:.1f} min (min {min(walls) / 60:.1f}, max "
+            f"{max(walls) / 60:.1f}), shared machine; an attempt whose partial run was deleted (restarted "
+            "from scratch) is not counted",
+            f"- each run: `python <script> --env-id <env> --seed <K> --total-timesteps {grid.total_timesteps} "
+            "--threads 1 <variant flags>" + "".join(" " + f for f in grid.common_flags) + "` in its job "
+            "folder (exact commands in each `result.json`)", "",
+            "| variant | script and flags |", "|---|---|",
+            *(f"| {v} | `{VARIANTS[v][0]}{''.join(' ' + f for f in VARIANTS[v][1])}`"
+              + (f" ({VARIANT_NOTES[v]})" if v in VARIANT_NOTES else "") + " |" for v in grid.variants), ""]
+
+
+def final_row(env, lab, rs, budget):
+    """One variant's row of the final-return table: (row, final returns, (late mean, count) per run, notes on the
+    runs that diverged)."""
+    fe = [(r[0]["seed"], final_eval(r[2])) for r in rs]
+    fe = [(s, f) for s, f in fe if f is not None]
+    vals = [f[1] for _, f in fe]
+    late = [x for x in (late_return(r[2], budget) for r in rs) if x is not None]
+    steps = sorted({f[0] for _, f in fe})
+    m, h = mean_ci(vals)
+    iq, lo, hi = iqm_ci(vals) if vals else (float("nan"),) * 3
+    iq_s = ("-" if not vals else f"{num(iq)} (n<5: no CI)" if len(vals) < 5
+            else f"{num(iq)} [{num(lo)}, {num(hi)}]" if np.isfinite(lo) else num(iq))
+    div = {r[0]["seed"]: r[1].get("diverged_line", "diverged") for r in rs if r[1].get("diverged")}
+    notes = [f"{lab} seed {s}: {line.strip()}" for s, line in sorted(div.items())]
+    per = ", ".join(f"{s}: {num(f[1])}{'†' if s in div else ''}" for s, f in sorted(fe, key=lambda t: t[0]))
+    nan = any(not np.isfinite(v) for v in vals)
+    row = (f"| {lab} | {len(vals)} ({','.join(str(s) for s, _ in sorted(fe))}) | "
+           f"{','.join(f'{s:,}' for s in steps) or '-'} | {fmt(m, h)}{' NaN!' if nan else ''} | "
+           f"{iq_s} | {per or '-'} | {table2_cell(env, lab)} |")
+    return row, vals, late, notes
+
+
+def return_claim(a, b, evidence, finals, lates, has_runs, budget):
+    """The line of a claim 'a > b' on the final return (and its second look, the last fifth), and its CI."""
+    ci = diff_ci(finals[a], finals[b])
+    fa, fb = (fmt(*mean_ci(finals[v])) if finals[v] else no_value(has_runs[v], "evaluation") for v in (a, b))
+    nums = (f"{a} {fa} vs {b} {fb}"
+            + (f", difference {num(ci[0])} [{num(ci[1])}, {num(ci[2])}]" if ci else ""))
+    late = diff_ci(lates[a], lates[b])
+    nums += (f". Over the last fifth of the run (each run's mean of its evaluations from step "
+             f"{0.8 * budget:,.0f} on): {verdict(late).split(' (')[0]}, {a} "
+             f"{fmt_n(lates[a], no_value(has_runs[a], 'evaluation in the last fifth'))} vs {b} "
+             f"{fmt_n(lates[b], no_value(has_runs[b], 'evaluation in the last fifth'))}"
+             + (f", difference {num(late[0])} [{num(late[1])}, {num(late[2])}]" if late else ""))
+    return f"- {a} > {b} (final return): {verdict(ci)}. {nums}. Paper: {evidence}.", ci
+
+
+def bellman_claim(a, b, evidence, runs_a, runs_b, labels):
+    """The line of a claim 'a's Bellman error > b's' (runs_a, runs_b: their finished runs), and its CI."""
+    la = [x for x in (late_bellman(r[2]) for r in runs_a) if x is not None]
+    lb = [x for x in (late_bellman(r[2]) for r in runs_b) if x is not None]
+    ci = diff_ci(la, lb)
+    nums = (f"median squared Bellman error over the second half of each run, geometric mean over "
+            f"runs: {a} {10 ** np.mean(la):.3g} (n={len(la)}) vs {b} {10 ** np.mean(lb):.3g} "
+            f"(n={len(lb)})" if la and lb else "no Bellman error logged" if runs_a and runs_b
+            else "no finished run on a side yet")
+    if ci:
+        nums += (f"; ratio {10 ** ci[0]:.3g}x, 95% CI [{10 ** ci[1]:.3g}x, {10 ** ci[2]:.3g}x] "
+                 "(Welch t on log10)")
+    return (f"- {a} Bellman error > {b}'s: {verdict(ci)}. {nums}. Paper: {evidence}."
+            + (f" ({b}'s loss holds lam times this very residual, so part of the gap is by "
+               "construction" + ("; the Bellman table below has plain SAC beside it" if "SAC"
+                                 in labels else "") + ".)" if b.startswith("DouBel") else "")), ci
+
+
+def orderings_lines(env, labels, runs, finals, lates, late_counts, budget):
+    """The paper's orderings between the grid's variants, each with its verdict at this budget. Returns (lines,
+    [(claim, CI of the difference)])."""
+    claims = claims_for(env, labels)
+    if not claims:
+        return [], []
+    lines = ["Orderings the paper claims, at this budget (95% Welch-t CI of the difference of means, "
+             "for the Bellman error of the runs' log10 medians, i.e. of the log of the ratio; holds = CI "
+             "above 0 (a ratio above 1), does not hold = CI below 0, else undecided). The verdict is on "
+             "the final return, Table 2's statistic; the one on the last fifth of the run is a second "
+             "look, not counted in the summary ("
+             + (f"less noisy: each run's mean over its evaluations from 80% of the budget on, "
+                f"{np.median(late_counts):.0f} per run (median), instead of its last one"
+                if late_counts and np.median(late_counts) > 1 else
+                "here one evaluation per run, so mostly the final return again") + "):", ""]
+    verdicts = []
+    has_runs = {lab: bool(runs.get((env, lab))) for lab in labels}
+    for a, b, what, evidence in claims:
+        if what == "return":
+            line, ci = return_claim(a, b, evidence, finals, lates, has_runs, budget)
+            verdicts.append((f"{a} > {b}", ci))
+        else:
+            line, ci = bellman_claim(a, b, evidence, runs.get((env, a), []), runs.get((env, b), []), labels)
+            verdicts.append((f"{a}'s Bellman error > {b}'s", ci))
+        lines.append(line)
+    return lines + [""], verdicts
+
+
+def returns_figure(path, env, g, labels, runs):
+    """The learning curves: left, mean and 95% t band over the seeds; right, every run. Returns the page's lines."""
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_runs) = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+    seen = []  # every run's values: the band of a 2-seed mean (t = 12.7) must not set the axis
+    for i, lab in enumerate(labels):
+        rs = runs.get((env, lab), [])
+        band = curve_band(rs, "eval/episodic_return") if rs else None
+        if band is None:
+            continue
+        x, m, h = band
+        ax.plot(x, m, color=f"C{i}", label=f"{lab} (n={len(rs)})")
+        ax.fill_between(x, m - h, m + h, color=f"C{i}", alpha=0.2)
+        for k, r in enumerate(rs):
+            pts = r[2].get("eval/episodic_return", [])
+            seen += [v for _, v in pts]
+            ax_runs.plot(*zip(*pts), color=f"C{i}", lw=0.8, alpha=0.8, label=lab if k == 0 else None)
+    if seen:
+        lo, hi = min(seen), max(seen)
+        ax.set_ylim(lo - 0.05 * (hi - lo + 1), hi + 0.05 * (hi - lo + 1))
+    for a, title in ((ax, f"{env}: mean and 95% t CI over seeds ({g})"), (ax_runs, "every run")):
+        a.set_xlabel("environment steps")
+        a.set_title(title)
+        a.grid(alpha=0.3)
+    ax.set_ylabel("deterministic eval return")
+    ax.legend(fontsize=8)
+    if seen:
+        ax_runs.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return [f"![learning curves]({path.name})", "",
+            f"`{path.name}`: `eval/episodic_return` against environment steps, mean and 95% t band "
+            "over the seeds (steps every run logged), the axis limited to the runs' own values; right, "
+            "every run.", ""]
+
+
+def bellman_figure(path, env, g, labels, runs):
+    """Every run's squared Bellman error, log scale (Fig. 4 has SAC (T10) and DouBel; the others for scale). Returns
+    the page's lines (none when no variant has a finished run)."""
+    import matplotlib.pyplot as plt
+
+    if not any(runs.get((env, lab)) for lab in labels):
+        return []
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for i, lab in enumerate(labels):
+        for k, r in enumerate(runs.get((env, lab), [])):
+            pts = r[2].get("losses/bellman_error", [])
+            if pts:
+                ax.plot(*zip(*pts), color=f"C{i}", lw=0.8, alpha=0.8,
+                        label=f"{lab} (each of {len(runs[(env, lab)])} runs)" if k == 0 else None)
+    ax.set_yscale("log")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("squared Bellman error (losses/bellman_error)")
+    ax.set_title(f"{env}: every run, log scale (Fig. 4 style, {g})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    shown = [lab for lab in labels if runs.get((env, lab))]
+    missing = [lab for lab in labels if lab not in shown]
+    return [f"![Bellman error]({path.name})", "",
+            f"`{path.name}`: `losses/bellman_error` of every run of {', '.join(shown)}, as logged "
+            "(every `--log-every` steps)" + (f"; no finished run yet: {', '.join(missing)}"
+                                             if missing else "") + ".", ""]
+
+
+def env_lines(out, g, grid, env, jobs, runs):
+    """One environment of a grid: the summary, the final-return table, the orderings, the Bellman table, the
+    figures (written beside the page, out)."""
+    labels = [lab for lab in dict.fromkeys(j["variant"] for j in jobs if j["env"] == env)]
+    table = ["`eval/episodic_return` at the last evaluation of each run (the mean over the script's "
+             "evaluation episodes of the deterministic policy); mean ± 95% CI (Student t over seeds) and "
+             "interquartile mean [95% percentile-bootstrap CI] by rliable (below 5 runs the IQM of n values "
+             "is their mean or median and a bootstrap CI is close to the seeds' range, so none is shown). "
+             "With the SAC scripts' defaults an evaluation is 5 episodes every 10K steps, and learning "
+             "starts at 10K.",
+             "",
+             "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed | "
+             "paper Table 2, 500K steps, mean ± 95% CI, 20 runs |", "|---|---|---|---|---|---|---|"]
+    finals, lates, late_counts, diverged_notes = {}, {}, [], []
+    for lab in labels:
+        row, finals[lab], late, notes = final_row(env, lab, runs.get((env, lab), []), grid.total_timesteps)
+        table.append(row)
+        lates[lab] = [m for m, _ in late]
+        late_counts += [k for _, k in late]
+        diverged_notes += notes
+    table.append("")
+    if diverged_notes:
+        table += ["† the run diverged (the script stopped with exit code 3 on a non-finite value); its value is"
+                  " its last evaluation before that, which flatters the diverged variant. "
+                  + "; ".join(diverged_notes), ""]
+    orderings, verdicts = orderings_lines(env, labels, runs, finals, lates, late_counts, grid.total_timesteps)
+    table += orderings
+    table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps)
+    figure = f"{out.stem}_{g}_{slug(env)}"
+    return ([f"### {env}: final deterministic evaluation return", "",
+             *summary_lines(env, labels, finals, verdicts, grid.total_timesteps), *table]
+            + returns_figure(out.parent / f"{figure}_returns.png", env, g, labels, runs)
+            + bellman_figure(out.parent / f"{figure}_bellman.png", env, g, labels, runs))
+
+
+def grid_lines(args, out, g, dirs):
+    """One grid's section of the page: its runs, a table per environment, every run's provenance, what is left."""
+    grid = GRIDS[g]
+    jobs = list_jobs(g, grid, args.raw_dir)
+    done = [j for j in jobs if job_done(j)]
+    runs = {}
+    for j in done:
+        runs.setdefault((j["env"], j["variant"]), []).append((j, *load_run(j)))
+    total = len(jobs)
+    lines = [f"## Grid `{g}`: {', '.join(grid.envs)}, {grid.total_timesteps:,} environment steps, seeds "
+             f"{grid.seeds[0]}-{grid.seeds[-1]}", ""]
+    if grid.note:
+        lines += [grid.note + ".", ""]
+    partial = len(done) < total
+    lines += [(f"**PARTIAL: {len(done)} of {total} runs finished.** Every number below may change as the "
+               "remaining runs land; with fewer than 2 runs a variant has no CI."
+               if partial else f"All {total} runs finished."), ""]
+    rerun = f"python benchmarks/sweep.py {GRID_FLAGS.get(g, '--grid ' + g)} --workers 2{dirs}"
+    if not done:
+        return lines + [f"Nothing finished yet. Run: `{rerun}`", ""] + progress_lines(grid, jobs)
+    lines += grid_runs_lines(grid, runs)
+    for env in grid.envs:
+        lines += env_lines(out, g, grid, env, jobs, runs)
+    lines += provenance_lines(runs)
+    todo = [j for j in jobs if not job_done(j)]
+    lines += progress_lines(grid, todo)
+    if todo:
+        lines += [f"Still to run ({len(todo)}): `{rerun}` "
+                  "(resumes; `--dry-run` lists them).", ""]
+    return lines
+
+
+def other_grids_lines(dirs):
+    """The page's last section: the commands of the study's grids and of the paper's full Table 2."""
+    return ["## The other grids", "",
+            f"- `python benchmarks/sweep.py --grid walker-must --workers 2{dirs}`: the must grid (25 runs), "
+            "resumes.",
+            f"- `python benchmarks/sweep.py --grid hopper-should --workers 2{dirs}`: Hopper-v4, SAC, SAC (T10), "
+            "DouBel, 5 seeds, 100K steps (15 runs).",
+            f"- `python benchmarks/sweep.py --grid lam-sweep --workers 2{dirs}`: App. A.3's lam in "
+            "{0.01, 0.05, 0.1, 0.2, 0.5}, DouBel with a 3-layer critic (as A.3 says), Walker2d-v4, 3 seeds, "
+            "100K steps (15 runs).",
+            "- `python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition <partition> "
+            "--timeout-min 1440 --array-parallelism 256`: Table 2 in full (5 environments x 7 columns x 20 seeds, "
+            "500K steps: 700 jobs) as one SLURM array through submitit; a job that is preempted or reaches its "
+            "time limit is requeued and resumes from its checkpoint. `--dry-run` lists the jobs and what sbatch is "
+            "given; `--slurm-extra account=<a> qos=<q>` adds sbatch options, `--slurm-setup '<shell line>'` runs "
+            "lines before each script; the jobs run this checkout's Python and scripts by their paths, so the "
+            "compute nodes must see them (and `--raw-dir`) at the same paths; while the array is queued or "
+            "running, the same command refuses to submit it again (it asks `squeue`).",
+            f"- `python benchmarks/sweep.py --grid walker-must hopper-should lam-sweep --workers 2{dirs}`: the "
+            "three study grids as one queue, in that order (what is finished is skipped).", ""]
+
+
+def write_report(args, command, rewritten):
+    """The page (args.out_md) and its PNGs, written atomically (a reader never sees half a page)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+
+    out = Path(args.out_md)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dirs = dir_flags(args)
+    lines = header_lines(args, command, rewritten, dirs)
+    for g in report_grids(args):
+        lines += grid_lines(args, out, g, dirs)
+    lines += other_grids_lines(dirs)
+    tmp = Path(str(out) + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, out)
+    print(f"report: {out}", flush=True)
