@@ -35,24 +35,10 @@ from torch.utils.tensorboard.summary import hparams
 @dataclass
 class Args:
     """Flags of this script. Run folders, TensorBoard tags, checkpoints and exit codes: docs/conventions.md"""
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment, part of the run folder's name"""
-    seed: int = 1
-    """seed of Python, NumPy, torch and the environment"""
-    cuda: bool = True
-    """use CUDA when it is available"""
-    threads: int = 1
-    """torch CPU threads (0: torch's default, all cores); 1 keeps a run fast when other jobs share the cores"""
-    save_model: bool = False
-    """save the Q-network to runs/<run_name>/model.pt at the end, at each checkpoint and on SIGINT/SIGTERM/SIGUSR2"""
-    capture_video: bool = False
-    """record the first episode of each evaluation as an MP4 in runs/<run_name>/videos/"""
-    checkpoint_every: int = 50_000
-    """write runs/<run_name>/checkpoint.pt every N env steps, at the end and on SIGINT/SIGTERM/SIGUSR2 (0: never)"""
-    resume: str | None = None
-    """continue the run in this folder (runs/<run_name>) from its checkpoint.pt, exactly, with its stored flags"""
     env_id: str = "MinAtar/Breakout-v1"
     """the Gymnasium id of a discrete-action environment (MinAtar/<Game>-v1, LunarLander-v3, CartPole-v1)"""
+    seed: int = 1
+    """seed of Python, NumPy, torch and the environment"""
     total_timesteps: int = 1_000_000
     """environment steps in the whole run"""
     buffer_size: int = 1_000_000
@@ -81,12 +67,46 @@ class Args:
     """episodes per evaluation"""
     log_every: int = 1_000
     """write the losses to TensorBoard every N environment steps"""
+    # --- the run's machinery: nothing below changes what a run computes ---
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment, part of the run folder's name"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    threads: int = 1
+    """torch CPU threads (0: torch's default, all cores); 1 keeps a run fast when other jobs share the cores"""
+    save_model: bool = False
+    """save the Q-network to runs/<run_name>/model.pt at the end, at each checkpoint and on SIGINT/SIGTERM/SIGUSR2"""
+    capture_video: bool = False
+    """record the first episode of each evaluation as an MP4 in runs/<run_name>/videos/"""
+    checkpoint_every: int = 50_000
+    """write runs/<run_name>/checkpoint.pt every N env steps, at the end and on SIGINT/SIGTERM/SIGUSR2 (0: never)"""
+    resume: str | None = None
+    """continue the run in this folder (runs/<run_name>) from its checkpoint.pt, exactly, with its stored flags"""
 
 
-def fail(message):
-    """Bad input: one line on stderr and exit code 2, before any work is done."""
-    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
-    sys.exit(2)
+def check_args(args):
+    """This script's own flags and the environment it needs (check_common: the checks every script shares)."""
+    check_common(args)
+    if args.target_every < 1:
+        fail(f"--target-every must be >= 1 (gradient steps between target copies), got {args.target_every}")
+    if args.train_frequency <= 0:
+        fail(f"--train-frequency must be > 0, got {args.train_frequency}")
+    if not (0.0 <= args.end_e <= 1.0 and 0.0 <= args.start_e <= 1.0 and 0.0 < args.exploration_fraction <= 1.0):
+        fail("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
+    if args.capture_video and args.env_id.startswith("MinAtar/") and importlib.util.find_spec("seaborn") is None:
+        fail("--capture-video of a MinAtar game needs seaborn, which MinAtar renders with: pip install seaborn")
+    env = open_env(make_env, args.env_id)
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        fail(f"DQN needs a discrete (Discrete) action space; {args.env_id} has {env.action_space}")
+    if not isinstance(env.observation_space, gym.spaces.Box):
+        fail(f"DQN here needs a Box observation space; {args.env_id} has {env.observation_space}")
+    return env
+
+
+def make_env(env_id, render=False):
+    """One environment: the training one, or the evaluation one (which renders frames for --capture-video)."""
+    register_minatar()
+    return gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id)
 
 
 def register_minatar():
@@ -97,31 +117,6 @@ def register_minatar():
     logging.disable(logging.NOTSET)
     if "MinAtar/Breakout-v1" not in gym.registry:  # once per process
         minatar.gym.register_envs()
-
-
-def check_args(args):
-    """Validate the flags and the environment; returns the environment, made once."""
-    check_common(args)
-    if args.target_every < 1:
-        fail(f"--target-every must be >= 1 (gradient steps between target copies), got {args.target_every}")
-    for name in ("total_timesteps", "buffer_size", "batch_size", "train_frequency", "eval_episodes", "log_every"):
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if args.learning_starts < 1 or args.eval_every < 0 or args.threads < 0:
-        fail("--learning-starts must be >= 1, --eval-every and --threads >= 0")
-    if not (0.0 <= args.end_e <= 1.0 and 0.0 <= args.start_e <= 1.0 and 0.0 < args.exploration_fraction <= 1.0):
-        fail("--start-e and --end-e must be in [0, 1], --exploration-fraction in (0, 1]")
-    register_minatar()
-    if args.env_id not in gym.registry:
-        fail(f"unknown environment '{args.env_id}' (not in Gymnasium's registry)")
-    env = make_env(args.env_id)
-    if not isinstance(env.action_space, gym.spaces.Discrete):
-        fail(f"DQN needs a discrete (Discrete) action space; {args.env_id} has {env.action_space}")
-    if not isinstance(env.observation_space, gym.spaces.Box):
-        fail(f"DQN here needs a Box observation space; {args.env_id} has {env.observation_space}")
-    if args.capture_video and args.env_id.startswith("MinAtar/") and importlib.util.find_spec("seaborn") is None:
-        fail("--capture-video of a MinAtar game needs seaborn, which MinAtar renders with: pip install seaborn")
-    return env
 
 
 def mlp(sizes):
@@ -227,9 +222,75 @@ def evaluate(q_network, env, episodes, device):
     return float(np.mean(returns))
 
 
+def main():
+    with Run(Args, check_args, make_env) as run:  # the flags, checked; seeds; the training and evaluation envs
+        args, env, device = run.args, run.env, run.device
+        obs_dim, n_actions = int(np.prod(env.observation_space.shape)), int(env.action_space.n)
+        obs_bytes = obs_dim * (1 if env.observation_space.dtype == np.bool_ else 4)
+        check_memory(args.buffer_size * (2 * obs_bytes + 8 + 4 + 4), device)  # the replay buffer (MinAtar: bool)
+
+        q_network = QNetwork(obs_dim, n_actions).to(device)
+        target_network = QNetwork(obs_dim, n_actions).to(device)
+        target_network.load_state_dict(q_network.state_dict())
+        fused = device.type in ("cpu", "cuda")  # one fused kernel per optimizer step instead of one per tensor
+        optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
+        rb = ReplayBuffer(args.buffer_size, env.observation_space.shape, env.observation_space.dtype, device)
+
+        def update(data):
+            """One gradient step of the Q-network."""
+            loss, info = dqn_loss(q_network, target_network, data, args.gamma)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            return info
+
+        # a new run's first reset, or a resumed one's checkpoint: these networks and optimizers and the buffer
+        # (model.pt, with --save-model: the network a policy needs, model_keys)
+        nets = {"q_network": q_network, "target_network": target_network}
+        obs = run.start(rb, nets, {"optimizer": optimizer}, model_keys=("q_network",))
+        writer = run.writer
+        for global_step in run.steps():
+            epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps,
+                                      global_step)
+            if random.random() < epsilon:
+                action = env.action_space.sample()
+            else:
+                with torch.no_grad():
+                    q_values = q_network(torch.as_tensor(obs, device=device)[None].float())
+                action = q_values.argmax(1).item()  # the environment needs the action on the host
+
+            next_obs, reward, terminated, truncated, infos = env.step(action)
+            # s' is the real next observation even when the episode is truncated; d = 1 only on termination
+            rb.add(obs, next_obs, action, reward, terminated)
+            obs = next_obs
+            if terminated or truncated:
+                # a manual reset: no transition that crosses two episodes ever reaches the buffer
+                writer.add_scalar("charts/episodic_return", infos["episode"]["r"], global_step)
+                writer.add_scalar("charts/episodic_length", infos["episode"]["l"], global_step)
+                obs, _ = env.reset()
+
+            if global_step >= args.learning_starts and global_step % args.train_frequency == 0:
+                data = rb.sample(args.batch_size)
+                info = update(data)
+                gradient_steps = (global_step - args.learning_starts) // args.train_frequency + 1
+                if gradient_steps % args.target_every == 0:  # hard copy every target_every gradient steps
+                    with torch.no_grad():
+                        for param, target_param in zip(q_network.parameters(), target_network.parameters()):
+                            target_param.copy_(param)
+                if global_step % args.log_every == 0:
+                    info["losses/bellman_error"] = bellman_error(q_network, data, args.gamma)
+                    run.log(info, global_step)  # reads the values back; a diverged run stops before it logs a NaN
+
+            if args.eval_every > 0 and global_step % args.eval_every == 0:
+                eval_return = evaluate(q_network, run.eval_env, args.eval_episodes, device)
+                writer.add_scalar("eval/episodic_return", eval_return, global_step)
+                print(f"step={global_step} eval_return={eval_return:.1f}", flush=True)
+
+
 # ---------------------------------------------------------------------------------------------------------------------
-# --- machinery: guards, run folder, flags in TensorBoard, divergence, checkpoint and exact resume ---------------------
-# Identical in sac.py, sac_doubel.py, sac_doubel_nb.py, dqn.py and dqn_doubel.py; the algorithm does not depend on it.
+# --- machinery: flags, guards, run folder, TensorBoard, signals, divergence, checkpoint and exact resume --------------
+# Identical in sac.py, sac_doubel.py, sac_doubel_nb.py, sac_bc.py, dqn.py and dqn_doubel.py. A student can skip it: the
+# algorithm above reaches it through `Run` (start, steps, log) and the `Recorder` that wraps the training environment.
 
 DIVERGED = 3  # exit code of a run whose values stopped being finite (2: bad input; 130/140/143: SIGINT/SIGUSR2/SIGTERM)
 BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones")
@@ -238,6 +299,166 @@ NOTED = set()
 
 class Diverged(Exception):
     """A non-finite value: the run stops, keeps its logs and its last good checkpoint, and exits with DIVERGED."""
+
+
+class Run:
+    """One training run. `Run(Args, check_args, make_env)` parses and checks the flags (those stored in the checkpoint
+    with --resume), seeds Python, NumPy and torch, and makes both environments; `start` creates the run folder, or
+    restores the checkpoint, and the TensorBoard writer; `steps` yields the environment steps and, after each, logs
+    the throughput, saves on schedule and stops on a signal; `log` writes losses, refusing non-finite ones. Used as
+    `with Run(...) as run:` it closes the log and the environments whatever happens, and exits DIVERGED on Diverged."""
+
+    def __init__(self, args_cls, check_args, make_env):
+        args = parse_flags(args_cls)
+        self.ckpt = load_checkpoint(args.resume) if args.resume is not None else None
+        self.args = args = resume_args(args_cls, self.ckpt, args.resume) if self.ckpt is not None else args
+        if args.capture_video:
+            os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders headless; before the first MuJoCo env is made
+        env = check_args(args)
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
+        self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        env.action_space.seed(args.seed)
+        self.env = Recorder(env)
+        self.eval_env = open_env(make_env, args.env_id, render=args.capture_video)
+        self.eval_env.reset(seed=args.seed + 10_000)
+        self.eval_env.action_space.seed(args.seed + 10_000)  # never sampled; seeded so that a checkpoint is repeatable
+        self.writer, self.handlers, self.stop, self.step = None, {}, [], 0
+
+    def start(self, rb, nets, optimizers, model_keys):
+        """Create the run folder and reset the environment, or restore the checkpoint (networks and targets,
+        optimizers, replay buffer, generators, the episode in progress); returns the first observation."""
+        args, ckpt = self.args, self.ckpt
+        self.rb, self.nets, self.optimizers, self.model_keys = rb, nets, optimizers, model_keys
+        self.run_dir = args.resume or make_run_dir(
+            f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        if args.capture_video:  # recording renders only: it draws from no generator and does not change the training
+            self.eval_env = gym.wrappers.RecordVideo(self.eval_env, f"{self.run_dir}/videos", disable_logger=True,
+                                                     episode_trigger=lambda episode: episode % args.eval_episodes == 0)
+        if ckpt is None:
+            obs = self.env.reset(seed=args.seed)[0]
+        else:
+            obs = restore(ckpt, nets, optimizers, rb, self.env, self.eval_env)
+            self.step = ckpt["loop"]["global_step"]
+        self.start_step = self.step
+        # SIGTERM (a cluster's preemption), SIGUSR2 (SLURM's warning before the time limit, as submitit asks for it)
+        # or SIGINT: finish the step, save, exit 128 + the signal (143 / 140 / 130)
+        self.handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)}
+        self.writer = SummaryWriter(self.run_dir, flush_secs=10, purge_step=self.step + 1 if ckpt is not None else None)
+        if ckpt is None:
+            log_flags(self.writer, args)
+        print(f"run: {self.run_dir} (device {self.device}, {torch.get_num_threads()} threads)"
+              + (f", resumed at step {self.step}" if ckpt is not None else ""))
+        return obs
+
+    def steps(self):
+        """global_step = start + 1, ..., --total-timesteps; after each step's body: throughput, checkpoint, signal."""
+        args = self.args
+        window_step, window_time = self.step, time.time()
+        for global_step in range(self.start_step + 1, args.total_timesteps + 1):
+            self.step = global_step
+            if args.capture_video:
+                self.eval_env.name_prefix = f"step{global_step}"
+            yield global_step
+            if global_step % args.log_every == 0:  # throughput of the last window, not since the start
+                sps = int((global_step - window_step) / (time.time() - window_time))
+                window_step, window_time = global_step, time.time()
+                self.writer.add_scalar("charts/SPS", sps, global_step)
+                if global_step % (5 * args.log_every) == 0:
+                    print(f"step={global_step} return={self.env.last_return:.1f} SPS={sps}", flush=True)
+            if self.stop or (args.checkpoint_every > 0 and global_step % args.checkpoint_every == 0):
+                self.save(checkpoint=args.checkpoint_every > 0)
+            if self.stop:
+                print(f"stopped by signal {self.stop[0]} at step {global_step}" + (
+                    f"; resume with --resume {self.run_dir}" if args.checkpoint_every > 0 else ""), flush=True)
+                sys.exit(128 + self.stop[0])
+        self.save(checkpoint=args.checkpoint_every > 0 and self.step % args.checkpoint_every != 0)
+        if args.save_model:
+            print(f"model saved to {self.run_dir}/model.pt")
+
+    def log(self, info, step):
+        """Write {tag: tensor} to TensorBoard: the only steps that read values back from the device. A diverged run
+        stops here, before it logs a NaN."""
+        values = {tag: value.item() for tag, value in info.items()}
+        check_finite(values)
+        for tag, value in values.items():
+            self.writer.add_scalar(tag, value, step)
+
+    def save(self, checkpoint):
+        """checkpoint.pt (if asked) and, with --save-model, model.pt, both atomically; never from NaN parameters."""
+        self.writer.flush()  # everything logged up to this step is on disk before the checkpoint that resumes after it
+        rec = self.env
+        loop = {"global_step": self.step, "episodic_return": rec.episodic_return,
+                "episodic_length": rec.episodic_length, "last_return": rec.last_return}
+        if checkpoint:
+            save_checkpoint(f"{self.run_dir}/checkpoint.pt", self.args, self.nets, self.optimizers, self.rb, loop,
+                            rec.episode, rec.obs, rec.env, self.eval_env)
+        if self.args.save_model:
+            check_finite({f"{k}'s parameters": torch.cat([p.reshape(-1) for p in self.nets[k].parameters()])
+                          for k in self.model_keys})
+            save_atomic({"script": os.path.basename(__file__), "args": vars(self.args),
+                         **{k: self.nets[k].state_dict() for k in self.model_keys}}, f"{self.run_dir}/model.pt")
+
+    def on_signal(self, signum, _):
+        """Only a second Ctrl-C exits at once: a repeated SIGTERM or SIGUSR2 (a scheduler or a process group signals
+        every process) must not cut the save short."""
+        if not self.stop:
+            self.stop.append(signum)
+            os.write(2, b"stopping after this step, saving first (a second Ctrl-C quits at once, unsaved)\n")
+        elif signum == signal.SIGINT:
+            os.write(2, b"quit unsaved: the run keeps its last periodic checkpoint\n")
+            sys.exit(130)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, traceback):
+        """An interrupted run keeps everything it has logged; a diverged one also its last good checkpoint."""
+        if self.writer is not None:
+            self.writer.close()
+        self.env.close()
+        self.eval_env.close()
+        for s, handler in self.handlers.items():  # a stopping run ignores a repeated SIGTERM / SIGUSR2 until it exits
+            signal.signal(s, signal.SIG_IGN if self.stop and s != signal.SIGINT else handler)
+        if kind is not None and issubclass(kind, Diverged):
+            print(f"{os.path.basename(__file__)}: error: diverged at step {self.step}: {error}", file=sys.stderr)
+            sys.exit(DIVERGED)
+
+
+class Recorder(gym.Wrapper):
+    """The training environment, recording what replays the episode in progress on resume (the generators' states
+    before its reset, the reset's seed, MinAtar's sticky action, which carries over from the last episode, and the
+    actions since) and its return and length, given in info["episode"] when it ends (as RecordEpisodeStatistics)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.episode, self.episodic_return, self.episodic_length, self.last_return = {}, 0.0, 0, float("nan")
+
+    def reset(self, *, seed=None, options=None):
+        sticky = getattr(getattr(self.env.unwrapped, "game", None), "last_action", None)
+        self.episode = {"rngs": {k: get_rng(r) for k, r in env_rngs(self.env).items()}, "seed": seed, "sticky": sticky,
+                        "actions": []}
+        self.episodic_return, self.episodic_length = 0.0, 0
+        self.obs, info = self.env.reset(seed=seed)
+        return self.obs, info
+
+    def step(self, action):
+        self.obs, reward, terminated, truncated, info = self.env.step(action)
+        self.episode["actions"].append(action)
+        self.episodic_return, self.episodic_length = self.episodic_return + float(reward), self.episodic_length + 1
+        if terminated or truncated:
+            self.last_return = self.episodic_return
+            info = {**info, "episode": {"r": self.episodic_return, "l": self.episodic_length}}
+        return self.obs, reward, terminated, truncated, info
+
+
+def fail(message):
+    """Bad input: one line on stderr and exit code 2, before any work is done."""
+    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 def parse_flags(cls, **kwargs):
@@ -274,15 +495,22 @@ def check_common(args):
         fail(f"--exp-name must be a plain folder name (no path separators), got '{args.exp_name}'")
     if args.checkpoint_every < 0:
         fail(f"--checkpoint-every must be >= 0 (0: no checkpoints), got {args.checkpoint_every}")
+    for name in ("total_timesteps", "buffer_size", "batch_size", "eval_episodes", "log_every"):
+        if getattr(args, name) <= 0:
+            fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.learning_starts < 1 or args.eval_every < 0 or args.threads < 0:
+        fail("--learning-starts must be >= 1, --eval-every and --threads >= 0")
 
 
-def make_env(env_id, **kwargs):
-    """gym.make; an id that cannot be made is one line and exit 2, Gymnasium's "out of date" warning one clean note."""
+def open_env(make_env, env_id, **kwargs):
+    """make_env(env_id); an id that cannot be made is one line and exit 2; Gymnasium's "out of date" warning a note."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            env = gym.make(env_id, **kwargs)
+            env = make_env(env_id, **kwargs)
         except Exception as e:  # e.g. Hopper-v3 (mujoco-py), Pusher-v4 (mujoco<3), phys2d/* (jax), GymV26 (shimmy)
+            if env_id not in gym.registry:
+                fail(f"unknown environment '{env_id}' (not in Gymnasium's registry)")
             fail(f"cannot make environment '{env_id}': {type(e).__name__}: {(str(e).splitlines() or [''])[0]}")
     for w in caught:
         if "is out of date" not in str(w.message):
@@ -367,14 +595,6 @@ def env_rngs(env):
     return rngs
 
 
-def reset_env(env, episode, seed=None):
-    """env.reset, remembering what replays the episode on resume: the generators' states before it, and the seed
-    (MinAtar: also its sticky action, which carries over from the last episode)."""
-    sticky = getattr(getattr(env.unwrapped, "game", None), "last_action", None)
-    episode.update(rngs={k: get_rng(r) for k, r in env_rngs(env).items()}, seed=seed, sticky=sticky, actions=[])
-    return env.reset(seed=seed)[0]
-
-
 def save_atomic(obj, path):
     torch.save(obj, path + ".tmp")  # then a rename: a kill or a full disk never leaves a truncated file behind
     os.replace(path + ".tmp", path)
@@ -417,13 +637,13 @@ def load_checkpoint(run_dir):
     return ckpt
 
 
-def resume_args(ckpt, run_dir):
+def resume_args(args_cls, ckpt, run_dir):
     """The stored flags; the command line may repeat them, but a flag that contradicts them is bad input."""
     try:
-        stored = Args(**dict(ckpt["args"], resume=run_dir))
+        stored = args_cls(**dict(ckpt["args"], resume=run_dir))
     except TypeError:
         fail(f"--resume {run_dir}: checkpoint.pt has flags this {os.path.basename(__file__)} does not know")
-    args = parse_flags(Args, default=stored)  # the command line parsed again, over the stored flags
+    args = parse_flags(args_cls, default=stored)  # the command line parsed again, over the stored flags
     for key, value in vars(args).items():
         if value != getattr(stored, key):
             fail(f"--{key.replace('_', '-')} {value} contradicts the run being resumed ({getattr(stored, key)})")
@@ -434,7 +654,7 @@ def resume_args(ckpt, run_dir):
     return args
 
 
-def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
+def restore(ckpt, nets, optimizers, rb, recorder, eval_env):
     """Load a checkpoint into a freshly built run; replay the episode in progress; returns its observation."""
     try:
         with torch.no_grad():
@@ -453,7 +673,7 @@ def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
         fail(f"--resume: checkpoint.pt does not match the networks these flags build: {type(e).__name__}: {e}")
     # The observation alone does not determine a MuJoCo state: replay the episode from its reset instead (same
     # generator states, same seed, same actions) and check that it reaches the stored observation bit for bit
-    stored = ckpt["episode"]
+    stored, env = ckpt["episode"], recorder.env
     env.reset(seed=ckpt["args"]["seed"])  # first as the run did: generators an env shares (MinAtar) are shared again
     for k, rng in env_rngs(env).items():
         set_rng(rng, stored["rngs"][k])
@@ -465,7 +685,9 @@ def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
     target = np.asarray(stored["obs"], dtype=np.asarray(obs).dtype)
     if np.asarray(obs).shape != target.shape or np.asarray(obs).tobytes() != target.tobytes():
         fail(f"--resume: {env.spec.id} replays its episode to another state: it cannot be resumed mid-episode")
-    episode.update(stored)
+    recorder.episode, recorder.obs = stored, obs
+    recorder.episodic_return, recorder.episodic_length, recorder.last_return = (
+        ckpt["loop"][k] for k in ("episodic_return", "episodic_length", "last_return"))
     for rngs, states in ((env_rngs(env), ckpt["env_rngs"]), (env_rngs(eval_env), ckpt["eval_env_rngs"])):
         for k, rng in rngs.items():
             set_rng(rng, states[k])
@@ -482,162 +704,4 @@ def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
 
 
 if __name__ == "__main__":
-    args = parse_flags(Args)
-    ckpt = load_checkpoint(args.resume) if args.resume is not None else None
-    args = resume_args(ckpt, args.resume) if ckpt is not None else args
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders headless; before the first MuJoCo env is made
-    env = check_args(args)
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-    env.action_space.seed(args.seed)
-    eval_env = make_env(args.env_id, **({"render_mode": "rgb_array"} if args.capture_video else {}))
-    eval_env.reset(seed=args.seed + 10_000)
-    obs_dim, n_actions = int(np.prod(env.observation_space.shape)), int(env.action_space.n)
-    obs_bytes = obs_dim * (1 if env.observation_space.dtype == np.bool_ else 4)
-    check_memory(args.buffer_size * (2 * obs_bytes + 8 + 4 + 4), device)  # the replay buffer (MinAtar: bool)
-    run_dir = args.resume or make_run_dir(
-        f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    if args.capture_video:  # recording renders only: it draws from no generator and does not change the training
-        eval_env = gym.wrappers.RecordVideo(eval_env, f"{run_dir}/videos", disable_logger=True,
-                                            episode_trigger=lambda episode: episode % args.eval_episodes == 0)
-
-    q_network = QNetwork(obs_dim, n_actions).to(device)
-    target_network = QNetwork(obs_dim, n_actions).to(device)
-    target_network.load_state_dict(q_network.state_dict())
-    fused = device.type in ("cpu", "cuda")  # one fused kernel per optimizer step instead of one per tensor
-    optimizer = torch.optim.Adam(q_network.parameters(), lr=args.learning_rate, fused=fused)
-    rb = ReplayBuffer(args.buffer_size, env.observation_space.shape, env.observation_space.dtype, device)
-
-    def update(data):
-        """One gradient step of the Q-network."""
-        loss, info = dqn_loss(q_network, target_network, data, args.gamma)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        return info
-
-    # what a checkpoint holds (model.pt: the network a policy needs); the loop's own counters are added below
-    nets = {"q_network": q_network, "target_network": target_network}
-    optimizers = {"optimizer": optimizer}
-    model_keys = ("q_network",)
-    episode = {}  # what replays the episode in progress on resume: see reset_env
-    start_step, episodic_return, episodic_length, last_return, gradient_steps = 0, 0.0, 0, float("nan"), 0
-    if ckpt is None:
-        obs = reset_env(env, episode, seed=args.seed)
-    else:
-        obs = restore(ckpt, nets, optimizers, rb, episode, env, eval_env)
-        start_step, episodic_return, episodic_length, last_return, gradient_steps = (
-            ckpt["loop"][k] for k in ("global_step", "episodic_return", "episodic_length", "last_return",
-                                      "gradient_steps"))
-
-    def save(checkpoint):
-        """checkpoint.pt (if asked) and, with --save-model, model.pt, both atomically; never from NaN parameters."""
-        writer.flush()  # everything logged up to this step is on disk before the checkpoint that resumes after it
-        loop = {"global_step": global_step, "episodic_return": episodic_return, "episodic_length": episodic_length,
-                "last_return": last_return, "gradient_steps": gradient_steps}
-        if checkpoint:
-            save_checkpoint(f"{run_dir}/checkpoint.pt", args, nets, optimizers, rb, loop, episode, obs, env, eval_env)
-        if args.save_model:
-            check_finite({f"{k}'s parameters": torch.cat([p.reshape(-1) for p in nets[k].parameters()])
-                          for k in model_keys})
-            save_atomic({"script": os.path.basename(__file__), "args": vars(args),
-                         **{k: nets[k].state_dict() for k in model_keys}}, f"{run_dir}/model.pt")
-
-    # SIGTERM (a cluster's preemption), SIGUSR2 (SLURM's warning before the time limit, as submitit asks for it) or
-    # SIGINT: finish the step, save, exit 128 + the signal (143 / 140 / 130). Only a second Ctrl-C exits at once: a
-    # repeated SIGTERM or SIGUSR2 (a scheduler or a process group signals every process) must not cut the save short
-    stop = []
-
-    def on_signal(signum, _):
-        if not stop:
-            stop.append(signum)
-            os.write(2, b"stopping after this step, saving first (a second Ctrl-C quits at once, unsaved)\n")
-        elif signum == signal.SIGINT:
-            os.write(2, b"quit unsaved: the run keeps its last periodic checkpoint\n")
-            sys.exit(130)
-
-    handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)}
-    writer = SummaryWriter(run_dir, flush_secs=10, purge_step=start_step + 1 if ckpt is not None else None)
-    if ckpt is None:
-        log_flags(writer, args)
-    print(f"run: {run_dir} (device {device}, {torch.get_num_threads()} threads)"
-          + (f", resumed at step {start_step}" if ckpt is not None else ""))
-    try:
-        global_step, window_step, window_time = start_step, start_step, time.time()
-        for global_step in range(start_step + 1, args.total_timesteps + 1):
-            epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_fraction * args.total_timesteps,
-                                      global_step)
-            if random.random() < epsilon:
-                action = env.action_space.sample()
-            else:
-                with torch.no_grad():
-                    q_values = q_network(torch.as_tensor(obs, device=device)[None].float())
-                action = q_values.argmax(1).item()  # the environment needs the action on the host
-
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            episode["actions"].append(action)
-            # s' is the real next observation even when the episode is truncated; d = 1 only on termination
-            rb.add(obs, next_obs, action, reward, terminated)
-            episodic_return, episodic_length = episodic_return + float(reward), episodic_length + 1
-            obs = next_obs
-            if terminated or truncated:
-                # a manual reset: no transition that crosses two episodes ever reaches the buffer
-                writer.add_scalar("charts/episodic_return", episodic_return, global_step)
-                writer.add_scalar("charts/episodic_length", episodic_length, global_step)
-                last_return, episodic_return, episodic_length = episodic_return, 0.0, 0
-                obs = reset_env(env, episode)
-
-            if global_step >= args.learning_starts and global_step % args.train_frequency == 0:
-                data = rb.sample(args.batch_size)
-                info = update(data)
-                gradient_steps += 1
-                if gradient_steps % args.target_every == 0:  # hard copy every target_every gradient steps
-                    with torch.no_grad():
-                        for param, target_param in zip(q_network.parameters(), target_network.parameters()):
-                            target_param.copy_(param)
-                if global_step % args.log_every == 0:  # the only steps that read values back from the device
-                    info["losses/bellman_error"] = bellman_error(q_network, data, args.gamma)
-                    values = {tag: value.item() for tag, value in info.items()}
-                    check_finite(values)  # a diverged run stops here, before it logs a NaN
-                    for tag, value in values.items():
-                        writer.add_scalar(tag, value, global_step)
-
-            if global_step % args.log_every == 0:  # throughput of the last window, not since the start
-                sps = int((global_step - window_step) / (time.time() - window_time))
-                window_step, window_time = global_step, time.time()
-                writer.add_scalar("charts/SPS", sps, global_step)
-                if global_step % (5 * args.log_every) == 0:
-                    print(f"step={global_step} return={last_return:.1f} SPS={sps}", flush=True)
-            if args.eval_every > 0 and global_step % args.eval_every == 0:
-                if args.capture_video:
-                    eval_env.name_prefix = f"step{global_step}"
-                eval_return = evaluate(q_network, eval_env, args.eval_episodes, device)
-                writer.add_scalar("eval/episodic_return", eval_return, global_step)
-                print(f"step={global_step} eval_return={eval_return:.1f}", flush=True)
-
-            if stop or (args.checkpoint_every > 0 and global_step % args.checkpoint_every == 0):
-                save(checkpoint=args.checkpoint_every > 0)
-            if stop:
-                print(f"stopped by signal {stop[0]} at step {global_step}" + (
-                    f"; resume with --resume {run_dir}" if args.checkpoint_every > 0 else ""), flush=True)
-                sys.exit(128 + stop[0])
-
-        save(checkpoint=args.checkpoint_every > 0 and global_step % args.checkpoint_every != 0)
-        if args.save_model:
-            print(f"model saved to {run_dir}/model.pt")
-    except Diverged as e:  # logs and the last good checkpoint stay on disk; exit code DIVERGED
-        print(f"{os.path.basename(__file__)}: error: diverged at step {global_step}: {e}", file=sys.stderr)
-        sys.exit(DIVERGED)
-    finally:  # an interrupted run keeps everything it has logged
-        writer.close()
-        env.close()
-        eval_env.close()
-        for s, handler in handlers.items():  # a stopping run ignores a repeated SIGTERM / SIGUSR2 until it has exited
-            signal.signal(s, signal.SIG_IGN if stop and s != signal.SIGINT else handler)
+    main()

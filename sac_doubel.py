@@ -36,28 +36,10 @@ from torch.utils.tensorboard.summary import hparams
 @dataclass
 class Args:
     """Flags of this script. Run folders, TensorBoard tags, checkpoints and exit codes: docs/conventions.md"""
-    exp_name: str = os.path.basename(__file__)[: -len(".py")]
-    """the name of this experiment, part of the run folder's name"""
-    seed: int = 1
-    """seed of Python, NumPy, torch and the environment"""
-    cuda: bool = True
-    """use CUDA when it is available"""
-    threads: int = 1
-    """torch CPU threads (0: torch's default, all cores); 1 keeps a run fast when other jobs share the cores"""
-    compile: bool = False
-    """torch.compile the update (about 1.1x on a 2-core CPU after 10-20 s: benchmarks/results/sac_levers.md)"""
-    bf16: bool = False
-    """matmuls in bf16 on CPUs with bf16 units (AMX, AVX512-BF16); weights, activations, Adam stay fp32"""
-    save_model: bool = False
-    """save the networks to runs/<run_name>/model.pt at the end, at each checkpoint and on SIGINT/SIGTERM/SIGUSR2"""
-    capture_video: bool = False
-    """record the first episode of each evaluation as an MP4 in runs/<run_name>/videos/"""
-    checkpoint_every: int = 50_000
-    """write runs/<run_name>/checkpoint.pt every N env steps, at the end and on SIGINT/SIGTERM/SIGUSR2 (0: never)"""
-    resume: str | None = None
-    """continue the run in this folder (runs/<run_name>) from its checkpoint.pt, exactly, with its stored flags"""
     env_id: str = "Walker2d-v4"
     """the Gymnasium id of a continuous-action environment"""
+    seed: int = 1
+    """seed of Python, NumPy, torch and the environment"""
     total_timesteps: int = 1_000_000
     """environment steps in the whole run"""
     buffer_size: int = 1_000_000
@@ -86,44 +68,55 @@ class Args:
     """episodes per evaluation"""
     log_every: int = 1_000
     """write the losses to TensorBoard every N environment steps"""
-
-
-# Target entropies of MBPO (Janner et al., 2019), as used by the paper (Table 3); -dim(A) elsewhere.
-MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "Walker2d": -3.0, "Ant": -4.0, "HalfCheetah": -3.0, "Humanoid": -2.0}
-
-
-def fail(message):
-    """Bad input: one line on stderr and exit code 2, before any work is done."""
-    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
-    sys.exit(2)
+    # --- the run's machinery: nothing below changes what a run computes ---
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment, part of the run folder's name"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    threads: int = 1
+    """torch CPU threads (0: torch's default, all cores); 1 keeps a run fast when other jobs share the cores"""
+    compile: bool = False
+    """torch.compile the update (about 1.1x on a 2-core CPU after 10-20 s: benchmarks/results/sac_levers.md)"""
+    bf16: bool = False
+    """matmuls in bf16 on CPUs with bf16 units (AMX, AVX512-BF16); weights, activations, Adam stay fp32"""
+    save_model: bool = False
+    """save the networks to runs/<run_name>/model.pt at the end, at each checkpoint and on SIGINT/SIGTERM/SIGUSR2"""
+    capture_video: bool = False
+    """record the first episode of each evaluation as an MP4 in runs/<run_name>/videos/"""
+    checkpoint_every: int = 50_000
+    """write runs/<run_name>/checkpoint.pt every N env steps, at the end and on SIGINT/SIGTERM/SIGUSR2 (0: never)"""
+    resume: str | None = None
+    """continue the run in this folder (runs/<run_name>) from its checkpoint.pt, exactly, with its stored flags"""
 
 
 def check_args(args):
-    """Validate the flags and the environment; returns the environment, made once."""
+    """This script's own flags and the environment it needs (check_common: the checks every script shares)."""
     check_common(args)
-    if args.lam < 0:
-        fail(f"--lam must be >= 0, got {args.lam}")
     if args.target_every < 0:
         fail(f"--target-every must be >= 0 (0 means Polyak averaging), got {args.target_every}")
     if not 0.0 < args.tau <= 1.0:
         fail(f"--tau must be in (0, 1], got {args.tau}")
     if args.critic_layers < 1:
         fail(f"--critic-layers must be >= 1, got {args.critic_layers}")
-    for name in ("total_timesteps", "buffer_size", "batch_size", "eval_episodes", "log_every"):
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if args.learning_starts < 1 or args.eval_every < 0 or args.threads < 0:
-        fail("--learning-starts must be >= 1, --eval-every and --threads >= 0")
+    if args.lam < 0:
+        fail(f"--lam must be >= 0, got {args.lam}")
     if args.bf16 and not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
         fail("--bf16 needs a CPU with bf16 matmul units (AVX512-BF16 or AMX); this one has none")
-    if args.env_id not in gym.registry:
-        fail(f"unknown environment '{args.env_id}' (not in Gymnasium's registry)")
-    env = make_env(args.env_id)
+    env = open_env(make_env, args.env_id)
     if not isinstance(env.action_space, gym.spaces.Box):
         fail(f"SAC needs a continuous (Box) action space; {args.env_id} has {env.action_space}")
     if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
         fail(f"SAC here needs a flat Box observation space; {args.env_id} has {env.observation_space}")
     return env
+
+
+def make_env(env_id, render=False):
+    """One environment: the training one, or the evaluation one (which renders frames for --capture-video)."""
+    return gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id)
+
+
+# Target entropies of MBPO (Janner et al., 2019), as used by the paper (Table 3); -dim(A) elsewhere.
+MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "Walker2d": -3.0, "Ant": -4.0, "HalfCheetah": -3.0, "Humanoid": -2.0}
 
 
 def mlp(sizes):
@@ -216,7 +209,7 @@ class ReplayBuffer:
                      self.dones[idx])
 
 
-def critic_loss(qf, data, next_actions, next_log_pi, target, alpha, gamma, lam):
+def critic_loss(qf, data, target, next_actions, next_log_pi, alpha, gamma, lam):
     """The FQE loss of one critic, (Q(s,a) - T)^2 (Alg. 2, line 3), and its DouBel term (Alg. 2, line 2).
 
     Returns (qf_loss, doubel_loss, Q(s,a)); the sum of the two losses is the critic's loss.
@@ -268,9 +261,132 @@ def evaluate(actor, env, episodes, device):
     return float(np.mean(returns))
 
 
+def main():
+    with Run(Args, check_args, make_env) as run:  # the flags, checked; seeds; the training and evaluation envs
+        args, env, device = run.args, run.env, run.device
+        if args.bf16:  # oneDNN rounds each fp32 matmul's inputs to bf16 and accumulates in fp32: no casts, fp32 outputs
+            torch.backends.mkldnn.matmul.fp32_precision = "bf16"
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+        target_entropy = args.target_entropy
+        if target_entropy is None:
+            target_entropy = MBPO_TARGET_ENTROPY.get(args.env_id.split("-")[0], -float(act_dim))
+        check_memory(args.buffer_size * (2 * obs_dim + act_dim + 2) * 4, device)  # the replay buffer, float32
+
+        actor = Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high).to(device)
+        qf1 = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
+        qf2 = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
+        qf1_target = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
+        qf2_target = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
+        qf1_target.load_state_dict(qf1.state_dict())
+        qf2_target.load_state_dict(qf2.state_dict())
+        qf_params = list(qf1.parameters()) + list(qf2.parameters())
+        qf_target_params = list(qf1_target.parameters()) + list(qf2_target.parameters())
+        log_alpha = torch.zeros(1, requires_grad=True, device=device)  # temperature alpha = exp(log_alpha), starts at 1
+        fused = device.type in ("cpu", "cuda")  # one fused kernel per optimizer step instead of one per tensor
+        q_optimizer = torch.optim.Adam(qf_params, lr=args.learning_rate, fused=fused)
+        actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, fused=fused)
+        a_optimizer = torch.optim.Adam([log_alpha], lr=args.learning_rate, fused=fused)
+        rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
+
+        def update(data):
+            """One gradient step of the critics, then of the actor and the temperature; returns the losses and a'."""
+            alpha = log_alpha.exp().detach()  # the temperature before this step's update, as in stable-baselines3
+
+            # soft target, shared by both critics: T = r + gamma (1-d) (min_j Qtarg_j(s',a') - alpha log pi(a'|s'))
+            with torch.no_grad():
+                next_actions, next_log_pi = actor(data.next_observations)
+                qf_next_target = torch.min(qf1_target(data.next_observations, next_actions),
+                                           qf2_target(data.next_observations, next_actions)).view(-1)
+                target = data.rewards + args.gamma * (1 - data.dones) * (qf_next_target - alpha * next_log_pi)
+
+            # each critic's residual uses its own next value: the residual is a property of its own features
+            qf1_loss, doubel1_loss, qf1_a_values = critic_loss(qf1, data, target, next_actions, next_log_pi, alpha,
+                                                               args.gamma, args.lam)
+            qf2_loss, doubel2_loss, qf2_a_values = critic_loss(qf2, data, target, next_actions, next_log_pi, alpha,
+                                                               args.gamma, args.lam)
+            qf_loss = qf1_loss + qf2_loss
+            doubel_loss = doubel1_loss + doubel2_loss
+            q_optimizer.zero_grad()
+            (qf_loss + doubel_loss).backward()
+            q_optimizer.step()
+
+            # actor: minimise alpha log pi(a|s) - min_j Q_j(s, a), a ~ pi(.|s), through the updated critics;
+            # temperature: minimise -log_alpha (log pi(a|s) + target entropy). The two losses share no parameter, so
+            # one backward serves both, and only the actor and log_alpha receive gradients (not the critics)
+            actions_pi, log_pi = actor(data.observations)
+            qf_pi = torch.min(qf1(data.observations, actions_pi), qf2(data.observations, actions_pi)).view(-1)
+            actor_loss = (alpha * log_pi - qf_pi).mean()
+            alpha_loss = -(log_alpha * (log_pi + target_entropy).detach()).mean()
+            actor_optimizer.zero_grad()
+            a_optimizer.zero_grad()
+            (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
+            actor_optimizer.step()
+            a_optimizer.step()
+            return {
+                "losses/qf_loss": qf_loss / 2,
+                "losses/doubel_loss": doubel_loss / 2,
+                "losses/qf_values": qf1_a_values.mean(),
+                "losses/actor_loss": actor_loss,
+                "losses/alpha": alpha[0],
+                "losses/alpha_loss": alpha_loss,
+            }, next_actions, next_log_pi
+
+        if args.compile:
+            update = torch.compile(update)
+
+        # a new run's first reset, or a resumed one's checkpoint: these networks and optimizers and the buffer
+        # (model.pt, with --save-model: the networks a policy needs, model_keys)
+        nets = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target,
+                "log_alpha": log_alpha}
+        optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "a_optimizer": a_optimizer}
+        obs = run.start(rb, nets, optimizers, model_keys=("actor", "qf1", "qf2"))
+        writer = run.writer
+        for global_step in run.steps():
+            if global_step <= args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                with torch.no_grad():
+                    action, _ = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+                action = action[0].cpu().numpy()
+                if not np.isfinite(action).all():  # never send a non-finite action into the environment
+                    raise Diverged("the actor's action is not finite")
+
+            next_obs, reward, terminated, truncated, infos = env.step(action)
+            # s' is the real next observation even when the episode is truncated; d = 1 only on termination
+            rb.add(obs, next_obs, action, reward, terminated)
+            obs = next_obs
+            if terminated or truncated:
+                # a manual reset: no transition that crosses two episodes ever reaches the buffer
+                writer.add_scalar("charts/episodic_return", infos["episode"]["r"], global_step)
+                writer.add_scalar("charts/episodic_length", infos["episode"]["l"], global_step)
+                obs, _ = env.reset()
+
+            if global_step >= args.learning_starts:
+                data = rb.sample(args.batch_size)
+                info, next_actions, next_log_pi = update(data)
+                gradient_steps = global_step - args.learning_starts + 1
+                with torch.no_grad():
+                    if args.target_every == 0:  # Polyak: targ <- (1 - tau) targ + tau current
+                        for param, target_param in zip(qf_params, qf_target_params):
+                            target_param.lerp_(param, args.tau)
+                    elif gradient_steps % args.target_every == 0:  # hard copy every target_every gradient steps
+                        for param, target_param in zip(qf_params, qf_target_params):
+                            target_param.copy_(param)
+                if global_step % args.log_every == 0:
+                    info["losses/bellman_error"] = bellman_error((qf1, qf2), data, next_actions, next_log_pi,
+                                                                 info["losses/alpha"], args.gamma)
+                    run.log(info, global_step)  # reads the values back; a diverged run stops before it logs a NaN
+
+            if args.eval_every > 0 and global_step % args.eval_every == 0:
+                eval_return = evaluate(actor, run.eval_env, args.eval_episodes, device)
+                writer.add_scalar("eval/episodic_return", eval_return, global_step)
+                print(f"step={global_step} eval_return={eval_return:.1f}", flush=True)
+
+
 # ---------------------------------------------------------------------------------------------------------------------
-# --- machinery: guards, run folder, flags in TensorBoard, divergence, checkpoint and exact resume ---------------------
-# Identical in sac.py, sac_doubel.py, sac_doubel_nb.py, dqn.py and dqn_doubel.py; the algorithm does not depend on it.
+# --- machinery: flags, guards, run folder, TensorBoard, signals, divergence, checkpoint and exact resume --------------
+# Identical in sac.py, sac_doubel.py, sac_doubel_nb.py, sac_bc.py, dqn.py and dqn_doubel.py. A student can skip it: the
+# algorithm above reaches it through `Run` (start, steps, log) and the `Recorder` that wraps the training environment.
 
 DIVERGED = 3  # exit code of a run whose values stopped being finite (2: bad input; 130/140/143: SIGINT/SIGUSR2/SIGTERM)
 BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones")
@@ -279,6 +395,166 @@ NOTED = set()
 
 class Diverged(Exception):
     """A non-finite value: the run stops, keeps its logs and its last good checkpoint, and exits with DIVERGED."""
+
+
+class Run:
+    """One training run. `Run(Args, check_args, make_env)` parses and checks the flags (those stored in the checkpoint
+    with --resume), seeds Python, NumPy and torch, and makes both environments; `start` creates the run folder, or
+    restores the checkpoint, and the TensorBoard writer; `steps` yields the environment steps and, after each, logs
+    the throughput, saves on schedule and stops on a signal; `log` writes losses, refusing non-finite ones. Used as
+    `with Run(...) as run:` it closes the log and the environments whatever happens, and exits DIVERGED on Diverged."""
+
+    def __init__(self, args_cls, check_args, make_env):
+        args = parse_flags(args_cls)
+        self.ckpt = load_checkpoint(args.resume) if args.resume is not None else None
+        self.args = args = resume_args(args_cls, self.ckpt, args.resume) if self.ckpt is not None else args
+        if args.capture_video:
+            os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders headless; before the first MuJoCo env is made
+        env = check_args(args)
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+        if args.threads > 0:
+            torch.set_num_threads(args.threads)
+        self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        env.action_space.seed(args.seed)
+        self.env = Recorder(env)
+        self.eval_env = open_env(make_env, args.env_id, render=args.capture_video)
+        self.eval_env.reset(seed=args.seed + 10_000)
+        self.eval_env.action_space.seed(args.seed + 10_000)  # never sampled; seeded so that a checkpoint is repeatable
+        self.writer, self.handlers, self.stop, self.step = None, {}, [], 0
+
+    def start(self, rb, nets, optimizers, model_keys):
+        """Create the run folder and reset the environment, or restore the checkpoint (networks and targets,
+        optimizers, replay buffer, generators, the episode in progress); returns the first observation."""
+        args, ckpt = self.args, self.ckpt
+        self.rb, self.nets, self.optimizers, self.model_keys = rb, nets, optimizers, model_keys
+        self.run_dir = args.resume or make_run_dir(
+            f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        if args.capture_video:  # recording renders only: it draws from no generator and does not change the training
+            self.eval_env = gym.wrappers.RecordVideo(self.eval_env, f"{self.run_dir}/videos", disable_logger=True,
+                                                     episode_trigger=lambda episode: episode % args.eval_episodes == 0)
+        if ckpt is None:
+            obs = self.env.reset(seed=args.seed)[0]
+        else:
+            obs = restore(ckpt, nets, optimizers, rb, self.env, self.eval_env)
+            self.step = ckpt["loop"]["global_step"]
+        self.start_step = self.step
+        # SIGTERM (a cluster's preemption), SIGUSR2 (SLURM's warning before the time limit, as submitit asks for it)
+        # or SIGINT: finish the step, save, exit 128 + the signal (143 / 140 / 130)
+        self.handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)}
+        self.writer = SummaryWriter(self.run_dir, flush_secs=10, purge_step=self.step + 1 if ckpt is not None else None)
+        if ckpt is None:
+            log_flags(self.writer, args)
+        print(f"run: {self.run_dir} (device {self.device}, {torch.get_num_threads()} threads)"
+              + (f", resumed at step {self.step}" if ckpt is not None else ""))
+        return obs
+
+    def steps(self):
+        """global_step = start + 1, ..., --total-timesteps; after each step's body: throughput, checkpoint, signal."""
+        args = self.args
+        window_step, window_time = self.step, time.time()
+        for global_step in range(self.start_step + 1, args.total_timesteps + 1):
+            self.step = global_step
+            if args.capture_video:
+                self.eval_env.name_prefix = f"step{global_step}"
+            yield global_step
+            if global_step % args.log_every == 0:  # throughput of the last window, not since the start
+                sps = int((global_step - window_step) / (time.time() - window_time))
+                window_step, window_time = global_step, time.time()
+                self.writer.add_scalar("charts/SPS", sps, global_step)
+                if global_step % (5 * args.log_every) == 0:
+                    print(f"step={global_step} return={self.env.last_return:.1f} SPS={sps}", flush=True)
+            if self.stop or (args.checkpoint_every > 0 and global_step % args.checkpoint_every == 0):
+                self.save(checkpoint=args.checkpoint_every > 0)
+            if self.stop:
+                print(f"stopped by signal {self.stop[0]} at step {global_step}" + (
+                    f"; resume with --resume {self.run_dir}" if args.checkpoint_every > 0 else ""), flush=True)
+                sys.exit(128 + self.stop[0])
+        self.save(checkpoint=args.checkpoint_every > 0 and self.step % args.checkpoint_every != 0)
+        if args.save_model:
+            print(f"model saved to {self.run_dir}/model.pt")
+
+    def log(self, info, step):
+        """Write {tag: tensor} to TensorBoard: the only steps that read values back from the device. A diverged run
+        stops here, before it logs a NaN."""
+        values = {tag: value.item() for tag, value in info.items()}
+        check_finite(values)
+        for tag, value in values.items():
+            self.writer.add_scalar(tag, value, step)
+
+    def save(self, checkpoint):
+        """checkpoint.pt (if asked) and, with --save-model, model.pt, both atomically; never from NaN parameters."""
+        self.writer.flush()  # everything logged up to this step is on disk before the checkpoint that resumes after it
+        rec = self.env
+        loop = {"global_step": self.step, "episodic_return": rec.episodic_return,
+                "episodic_length": rec.episodic_length, "last_return": rec.last_return}
+        if checkpoint:
+            save_checkpoint(f"{self.run_dir}/checkpoint.pt", self.args, self.nets, self.optimizers, self.rb, loop,
+                            rec.episode, rec.obs, rec.env, self.eval_env)
+        if self.args.save_model:
+            check_finite({f"{k}'s parameters": torch.cat([p.reshape(-1) for p in self.nets[k].parameters()])
+                          for k in self.model_keys})
+            save_atomic({"script": os.path.basename(__file__), "args": vars(self.args),
+                         **{k: self.nets[k].state_dict() for k in self.model_keys}}, f"{self.run_dir}/model.pt")
+
+    def on_signal(self, signum, _):
+        """Only a second Ctrl-C exits at once: a repeated SIGTERM or SIGUSR2 (a scheduler or a process group signals
+        every process) must not cut the save short."""
+        if not self.stop:
+            self.stop.append(signum)
+            os.write(2, b"stopping after this step, saving first (a second Ctrl-C quits at once, unsaved)\n")
+        elif signum == signal.SIGINT:
+            os.write(2, b"quit unsaved: the run keeps its last periodic checkpoint\n")
+            sys.exit(130)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, traceback):
+        """An interrupted run keeps everything it has logged; a diverged one also its last good checkpoint."""
+        if self.writer is not None:
+            self.writer.close()
+        self.env.close()
+        self.eval_env.close()
+        for s, handler in self.handlers.items():  # a stopping run ignores a repeated SIGTERM / SIGUSR2 until it exits
+            signal.signal(s, signal.SIG_IGN if self.stop and s != signal.SIGINT else handler)
+        if kind is not None and issubclass(kind, Diverged):
+            print(f"{os.path.basename(__file__)}: error: diverged at step {self.step}: {error}", file=sys.stderr)
+            sys.exit(DIVERGED)
+
+
+class Recorder(gym.Wrapper):
+    """The training environment, recording what replays the episode in progress on resume (the generators' states
+    before its reset, the reset's seed, MinAtar's sticky action, which carries over from the last episode, and the
+    actions since) and its return and length, given in info["episode"] when it ends (as RecordEpisodeStatistics)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.episode, self.episodic_return, self.episodic_length, self.last_return = {}, 0.0, 0, float("nan")
+
+    def reset(self, *, seed=None, options=None):
+        sticky = getattr(getattr(self.env.unwrapped, "game", None), "last_action", None)
+        self.episode = {"rngs": {k: get_rng(r) for k, r in env_rngs(self.env).items()}, "seed": seed, "sticky": sticky,
+                        "actions": []}
+        self.episodic_return, self.episodic_length = 0.0, 0
+        self.obs, info = self.env.reset(seed=seed)
+        return self.obs, info
+
+    def step(self, action):
+        self.obs, reward, terminated, truncated, info = self.env.step(action)
+        self.episode["actions"].append(action)
+        self.episodic_return, self.episodic_length = self.episodic_return + float(reward), self.episodic_length + 1
+        if terminated or truncated:
+            self.last_return = self.episodic_return
+            info = {**info, "episode": {"r": self.episodic_return, "l": self.episodic_length}}
+        return self.obs, reward, terminated, truncated, info
+
+
+def fail(message):
+    """Bad input: one line on stderr and exit code 2, before any work is done."""
+    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
+    sys.exit(2)
 
 
 def parse_flags(cls, **kwargs):
@@ -315,15 +591,22 @@ def check_common(args):
         fail(f"--exp-name must be a plain folder name (no path separators), got '{args.exp_name}'")
     if args.checkpoint_every < 0:
         fail(f"--checkpoint-every must be >= 0 (0: no checkpoints), got {args.checkpoint_every}")
+    for name in ("total_timesteps", "buffer_size", "batch_size", "eval_episodes", "log_every"):
+        if getattr(args, name) <= 0:
+            fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.learning_starts < 1 or args.eval_every < 0 or args.threads < 0:
+        fail("--learning-starts must be >= 1, --eval-every and --threads >= 0")
 
 
-def make_env(env_id, **kwargs):
-    """gym.make; an id that cannot be made is one line and exit 2, Gymnasium's "out of date" warning one clean note."""
+def open_env(make_env, env_id, **kwargs):
+    """make_env(env_id); an id that cannot be made is one line and exit 2; Gymnasium's "out of date" warning a note."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            env = gym.make(env_id, **kwargs)
+            env = make_env(env_id, **kwargs)
         except Exception as e:  # e.g. Hopper-v3 (mujoco-py), Pusher-v4 (mujoco<3), phys2d/* (jax), GymV26 (shimmy)
+            if env_id not in gym.registry:
+                fail(f"unknown environment '{env_id}' (not in Gymnasium's registry)")
             fail(f"cannot make environment '{env_id}': {type(e).__name__}: {(str(e).splitlines() or [''])[0]}")
     for w in caught:
         if "is out of date" not in str(w.message):
@@ -408,14 +691,6 @@ def env_rngs(env):
     return rngs
 
 
-def reset_env(env, episode, seed=None):
-    """env.reset, remembering what replays the episode on resume: the generators' states before it, and the seed
-    (MinAtar: also its sticky action, which carries over from the last episode)."""
-    sticky = getattr(getattr(env.unwrapped, "game", None), "last_action", None)
-    episode.update(rngs={k: get_rng(r) for k, r in env_rngs(env).items()}, seed=seed, sticky=sticky, actions=[])
-    return env.reset(seed=seed)[0]
-
-
 def save_atomic(obj, path):
     torch.save(obj, path + ".tmp")  # then a rename: a kill or a full disk never leaves a truncated file behind
     os.replace(path + ".tmp", path)
@@ -458,13 +733,13 @@ def load_checkpoint(run_dir):
     return ckpt
 
 
-def resume_args(ckpt, run_dir):
+def resume_args(args_cls, ckpt, run_dir):
     """The stored flags; the command line may repeat them, but a flag that contradicts them is bad input."""
     try:
-        stored = Args(**dict(ckpt["args"], resume=run_dir))
+        stored = args_cls(**dict(ckpt["args"], resume=run_dir))
     except TypeError:
         fail(f"--resume {run_dir}: checkpoint.pt has flags this {os.path.basename(__file__)} does not know")
-    args = parse_flags(Args, default=stored)  # the command line parsed again, over the stored flags
+    args = parse_flags(args_cls, default=stored)  # the command line parsed again, over the stored flags
     for key, value in vars(args).items():
         if value != getattr(stored, key):
             fail(f"--{key.replace('_', '-')} {value} contradicts the run being resumed ({getattr(stored, key)})")
@@ -475,7 +750,7 @@ def resume_args(ckpt, run_dir):
     return args
 
 
-def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
+def restore(ckpt, nets, optimizers, rb, recorder, eval_env):
     """Load a checkpoint into a freshly built run; replay the episode in progress; returns its observation."""
     try:
         with torch.no_grad():
@@ -494,7 +769,7 @@ def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
         fail(f"--resume: checkpoint.pt does not match the networks these flags build: {type(e).__name__}: {e}")
     # The observation alone does not determine a MuJoCo state: replay the episode from its reset instead (same
     # generator states, same seed, same actions) and check that it reaches the stored observation bit for bit
-    stored = ckpt["episode"]
+    stored, env = ckpt["episode"], recorder.env
     env.reset(seed=ckpt["args"]["seed"])  # first as the run did: generators an env shares (MinAtar) are shared again
     for k, rng in env_rngs(env).items():
         set_rng(rng, stored["rngs"][k])
@@ -506,7 +781,9 @@ def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
     target = np.asarray(stored["obs"], dtype=np.asarray(obs).dtype)
     if np.asarray(obs).shape != target.shape or np.asarray(obs).tobytes() != target.tobytes():
         fail(f"--resume: {env.spec.id} replays its episode to another state: it cannot be resumed mid-episode")
-    episode.update(stored)
+    recorder.episode, recorder.obs = stored, obs
+    recorder.episodic_return, recorder.episodic_length, recorder.last_return = (
+        ckpt["loop"][k] for k in ("episodic_return", "episodic_length", "last_return"))
     for rngs, states in ((env_rngs(env), ckpt["env_rngs"]), (env_rngs(eval_env), ckpt["eval_env_rngs"])):
         for k, rng in rngs.items():
             set_rng(rng, states[k])
@@ -523,216 +800,4 @@ def restore(ckpt, nets, optimizers, rb, episode, env, eval_env):
 
 
 if __name__ == "__main__":
-    args = parse_flags(Args)
-    ckpt = load_checkpoint(args.resume) if args.resume is not None else None
-    args = resume_args(ckpt, args.resume) if ckpt is not None else args
-    if args.capture_video:
-        os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders headless; before the first MuJoCo env is made
-    env = check_args(args)
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    if args.bf16:  # oneDNN rounds each fp32 matmul's inputs to bf16 and accumulates in fp32: no casts, fp32 outputs
-        torch.backends.mkldnn.matmul.fp32_precision = "bf16"
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-
-    env.action_space.seed(args.seed)
-    eval_env = make_env(args.env_id, **({"render_mode": "rgb_array"} if args.capture_video else {}))
-    eval_env.reset(seed=args.seed + 10_000)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    target_entropy = args.target_entropy
-    if target_entropy is None:
-        target_entropy = MBPO_TARGET_ENTROPY.get(args.env_id.split("-")[0], -float(act_dim))
-    check_memory(args.buffer_size * (2 * obs_dim + act_dim + 2) * 4, device)  # the replay buffer, float32
-    run_dir = args.resume or make_run_dir(f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    if args.capture_video:  # recording renders only: it draws from no generator and does not change the training
-        eval_env = gym.wrappers.RecordVideo(eval_env, f"{run_dir}/videos", disable_logger=True,
-                                            episode_trigger=lambda episode: episode % args.eval_episodes == 0)
-
-    actor = Actor(obs_dim, act_dim, env.action_space.low, env.action_space.high).to(device)
-    qf1 = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
-    qf2 = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
-    qf1_target = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
-    qf2_target = SoftQNetwork(obs_dim, act_dim, args.critic_layers).to(device)
-    qf1_target.load_state_dict(qf1.state_dict())
-    qf2_target.load_state_dict(qf2.state_dict())
-    qf_params = list(qf1.parameters()) + list(qf2.parameters())
-    qf_target_params = list(qf1_target.parameters()) + list(qf2_target.parameters())
-    log_alpha = torch.zeros(1, requires_grad=True, device=device)  # temperature alpha = exp(log_alpha), starts at 1
-    fused = device.type in ("cpu", "cuda")  # one fused kernel per optimizer step instead of one per tensor
-    q_optimizer = torch.optim.Adam(qf_params, lr=args.learning_rate, fused=fused)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, fused=fused)
-    a_optimizer = torch.optim.Adam([log_alpha], lr=args.learning_rate, fused=fused)
-    rb = ReplayBuffer(args.buffer_size, obs_dim, act_dim, device)
-
-    def update(data):
-        """One gradient step of the critics, then of the actor and the temperature; returns the losses and a'."""
-        alpha = log_alpha.exp().detach()  # the temperature before this step's update, as in stable-baselines3
-
-        # soft target, shared by both critics: T = r + gamma (1-d) (min_j Qtarg_j(s',a') - alpha log pi(a'|s'))
-        with torch.no_grad():
-            next_actions, next_log_pi = actor(data.next_observations)
-            qf_next_target = torch.min(qf1_target(data.next_observations, next_actions),
-                                       qf2_target(data.next_observations, next_actions)).view(-1)
-            target = data.rewards + args.gamma * (1 - data.dones) * (qf_next_target - alpha * next_log_pi)
-
-        # each critic's residual uses its own next value: the residual is a property of its own features
-        qf1_loss, doubel1_loss, qf1_a_values = critic_loss(qf1, data, next_actions, next_log_pi, target, alpha,
-                                                           args.gamma, args.lam)
-        qf2_loss, doubel2_loss, qf2_a_values = critic_loss(qf2, data, next_actions, next_log_pi, target, alpha,
-                                                           args.gamma, args.lam)
-        qf_loss = qf1_loss + qf2_loss
-        doubel_loss = doubel1_loss + doubel2_loss
-        q_optimizer.zero_grad()
-        (qf_loss + doubel_loss).backward()
-        q_optimizer.step()
-
-        # actor: minimise alpha log pi(a|s) - min_j Q_j(s, a), a ~ pi(.|s), through the updated critics;
-        # temperature: minimise -log_alpha (log pi(a|s) + target entropy). The two losses share no parameter, so
-        # one backward serves both, and only the actor and log_alpha receive gradients (not the critics)
-        actions_pi, log_pi = actor(data.observations)
-        qf_pi = torch.min(qf1(data.observations, actions_pi), qf2(data.observations, actions_pi)).view(-1)
-        actor_loss = (alpha * log_pi - qf_pi).mean()
-        alpha_loss = -(log_alpha * (log_pi + target_entropy).detach()).mean()
-        actor_optimizer.zero_grad()
-        a_optimizer.zero_grad()
-        (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
-        actor_optimizer.step()
-        a_optimizer.step()
-        return {
-            "losses/qf_loss": qf_loss / 2,
-            "losses/doubel_loss": doubel_loss / 2,
-            "losses/qf_values": qf1_a_values.mean(),
-            "losses/actor_loss": actor_loss,
-            "losses/alpha": alpha[0],
-            "losses/alpha_loss": alpha_loss,
-        }, next_actions, next_log_pi
-
-    if args.compile:
-        update = torch.compile(update)
-
-    # what a checkpoint holds (model.pt: the networks a policy needs); the loop's own counters are added below
-    nets = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target,
-            "log_alpha": log_alpha}
-    optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "a_optimizer": a_optimizer}
-    model_keys = ("actor", "qf1", "qf2")
-    episode = {}  # what replays the episode in progress on resume: see reset_env
-    start_step, episodic_return, episodic_length, last_return = 0, 0.0, 0, float("nan")
-    if ckpt is None:
-        obs = reset_env(env, episode, seed=args.seed)
-    else:
-        obs = restore(ckpt, nets, optimizers, rb, episode, env, eval_env)
-        start_step, episodic_return, episodic_length, last_return = (
-            ckpt["loop"][k] for k in ("global_step", "episodic_return", "episodic_length", "last_return"))
-
-    def save(checkpoint):
-        """checkpoint.pt (if asked) and, with --save-model, model.pt, both atomically; never from NaN parameters."""
-        writer.flush()  # everything logged up to this step is on disk before the checkpoint that resumes after it
-        loop = {"global_step": global_step, "episodic_return": episodic_return, "episodic_length": episodic_length,
-                "last_return": last_return}
-        if checkpoint:
-            save_checkpoint(f"{run_dir}/checkpoint.pt", args, nets, optimizers, rb, loop, episode, obs, env, eval_env)
-        if args.save_model:
-            check_finite({f"{k}'s parameters": torch.cat([p.reshape(-1) for p in nets[k].parameters()])
-                          for k in model_keys})
-            save_atomic({"script": os.path.basename(__file__), "args": vars(args),
-                         **{k: nets[k].state_dict() for k in model_keys}}, f"{run_dir}/model.pt")
-
-    # SIGTERM (a cluster's preemption), SIGUSR2 (SLURM's warning before the time limit, as submitit asks for it) or
-    # SIGINT: finish the step, save, exit 128 + the signal (143 / 140 / 130). Only a second Ctrl-C exits at once: a
-    # repeated SIGTERM or SIGUSR2 (a scheduler or a process group signals every process) must not cut the save short
-    stop = []
-
-    def on_signal(signum, _):
-        if not stop:
-            stop.append(signum)
-            os.write(2, b"stopping after this step, saving first (a second Ctrl-C quits at once, unsaved)\n")
-        elif signum == signal.SIGINT:
-            os.write(2, b"quit unsaved: the run keeps its last periodic checkpoint\n")
-            sys.exit(130)
-
-    handlers = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)}
-    writer = SummaryWriter(run_dir, flush_secs=10, purge_step=start_step + 1 if ckpt is not None else None)
-    if ckpt is None:
-        log_flags(writer, args)
-    print(f"run: {run_dir} (device {device}, {torch.get_num_threads()} threads)"
-          + (f", resumed at step {start_step}" if ckpt is not None else ""))
-    try:
-        global_step, window_step, window_time = start_step, start_step, time.time()
-        for global_step in range(start_step + 1, args.total_timesteps + 1):
-            if global_step <= args.learning_starts:
-                action = env.action_space.sample()
-            else:
-                with torch.no_grad():
-                    action, _ = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
-                action = action[0].cpu().numpy()
-                if not np.isfinite(action).all():  # never send a non-finite action into the environment
-                    raise Diverged("the actor's action is not finite")
-
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            episode["actions"].append(action)
-            # s' is the real next observation even when the episode is truncated; d = 1 only on termination
-            rb.add(obs, next_obs, action, reward, terminated)
-            episodic_return, episodic_length = episodic_return + float(reward), episodic_length + 1
-            obs = next_obs
-            if terminated or truncated:
-                # a manual reset: no transition that crosses two episodes ever reaches the buffer
-                writer.add_scalar("charts/episodic_return", episodic_return, global_step)
-                writer.add_scalar("charts/episodic_length", episodic_length, global_step)
-                last_return, episodic_return, episodic_length = episodic_return, 0.0, 0
-                obs = reset_env(env, episode)
-
-            if global_step >= args.learning_starts:
-                data = rb.sample(args.batch_size)
-                info, next_actions, next_log_pi = update(data)
-                gradient_steps = global_step - args.learning_starts + 1
-                with torch.no_grad():
-                    if args.target_every == 0:  # Polyak: targ <- (1 - tau) targ + tau current
-                        for param, target_param in zip(qf_params, qf_target_params):
-                            target_param.lerp_(param, args.tau)
-                    elif gradient_steps % args.target_every == 0:  # hard copy every target_every gradient steps
-                        for param, target_param in zip(qf_params, qf_target_params):
-                            target_param.copy_(param)
-                if global_step % args.log_every == 0:  # the only steps that read values back from the device
-                    info["losses/bellman_error"] = bellman_error((qf1, qf2), data, next_actions, next_log_pi,
-                                                                 info["losses/alpha"], args.gamma)
-                    values = {tag: value.item() for tag, value in info.items()}
-                    check_finite(values)  # a diverged run stops here, before it logs a NaN
-                    for tag, value in values.items():
-                        writer.add_scalar(tag, value, global_step)
-
-            if global_step % args.log_every == 0:  # throughput of the last window, not since the start
-                sps = int((global_step - window_step) / (time.time() - window_time))
-                window_step, window_time = global_step, time.time()
-                writer.add_scalar("charts/SPS", sps, global_step)
-                if global_step % (5 * args.log_every) == 0:
-                    print(f"step={global_step} return={last_return:.1f} SPS={sps}", flush=True)
-            if args.eval_every > 0 and global_step % args.eval_every == 0:
-                if args.capture_video:
-                    eval_env.name_prefix = f"step{global_step}"
-                eval_return = evaluate(actor, eval_env, args.eval_episodes, device)
-                writer.add_scalar("eval/episodic_return", eval_return, global_step)
-                print(f"step={global_step} eval_return={eval_return:.1f}", flush=True)
-
-            if stop or (args.checkpoint_every > 0 and global_step % args.checkpoint_every == 0):
-                save(checkpoint=args.checkpoint_every > 0)
-            if stop:
-                print(f"stopped by signal {stop[0]} at step {global_step}" + (
-                    f"; resume with --resume {run_dir}" if args.checkpoint_every > 0 else ""), flush=True)
-                sys.exit(128 + stop[0])
-
-        save(checkpoint=args.checkpoint_every > 0 and global_step % args.checkpoint_every != 0)
-        if args.save_model:
-            print(f"model saved to {run_dir}/model.pt")
-    except Diverged as e:  # logs and the last good checkpoint stay on disk; exit code DIVERGED
-        print(f"{os.path.basename(__file__)}: error: diverged at step {global_step}: {e}", file=sys.stderr)
-        sys.exit(DIVERGED)
-    finally:  # an interrupted run keeps everything it has logged
-        writer.close()
-        env.close()
-        eval_env.close()
-        for s, handler in handlers.items():  # a stopping run ignores a repeated SIGTERM / SIGUSR2 until it has exited
-            signal.signal(s, signal.SIG_IGN if stop and s != signal.SIGINT else handler)
+    main()

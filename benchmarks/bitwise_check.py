@@ -57,7 +57,10 @@ SKIPPED_TAGS = {"charts/SPS"}
 # Generators that nothing seeds nor draws from, so Gymnasium seeds them from the OS on first use and two runs of one
 # version store different states: the evaluation environment's action space (evaluation is deterministic), and in
 # MinAtar Gymnasium's np_random (MinAtar's reset(seed) seeds its game.random only, never calling Env.reset(seed)).
-SKIPPED_KEYS = {"eval_env_rngs.action_space"}
+# (The scripts seed the evaluation action space since the restructuring of issue 22; older versions do not.) And
+# `loop.gradient_steps`, which the DQN scripts stored before that restructuring and derive from the step since: a
+# counter that differed would show in every scalar and parameter after the first target copy.
+SKIPPED_KEYS = {"eval_env_rngs.action_space", "loop.gradient_steps"}
 SKIPPED_MINATAR = {"env_rngs.np_random", "eval_env_rngs.np_random", "episode.rngs.np_random"}
 
 
@@ -112,11 +115,11 @@ def first_diff(a, b, path, counts, skip=SKIPPED_KEYS, args_key=False):
     if type(a) is not type(b):
         return f"{path}: {type(a).__name__} vs {type(b).__name__}"
     if isinstance(a, dict):
-        keys = [k for k in a if k in b]
+        keys = [k for k in a if k in b]  # (a key in `skip` may be on one side only)
         if args_key:  # flags: compared where both versions have them; the others listed
             counts["args only in old"] += [k for k in a if k not in b]
             counts["args only in new"] += [k for k in b if k not in a]
-        elif set(a) != set(b):
+        elif {k for k in a if f"{path}.{k}" not in skip} != {k for k in b if f"{path}.{k}" not in skip}:
             return f"{path}: keys only in old {sorted(set(a) - set(b))}, only in new {sorted(set(b) - set(a))}"
         for k in keys:
             d = first_diff(a[k], b[k], f"{path}.{k}" if path else str(k), counts, skip, not path and k == "args")

@@ -232,38 +232,61 @@ def test_help_names_the_docs_page(script):
     assert pages and all((ROOT / page).is_file() for page in pages), result.stdout[:400]
 
 
-# The lines of sac.py that sac_bc.py changes: its docstring, its defaults (Walker2d-v4, T10), the loss with the
-# model terms, the update's call and backward, and the checkpoint's extra networks. sac_bc.py is kept in step with
-# sac.py by hand; a shared line changed in one file and not in the other shows up here as a new `-` line.
-SAC_BC_CHANGES = [
+# The lines of the baseline that each pair diff removes: the docstring, the target cadence the paper pairs with the
+# method (T10), the loss with its new terms, the update's call and backward, and (NB, BC) the checkpoint's extra
+# networks. The variants are kept in step with their baseline by hand; a shared line changed in one file and not in
+# the other shows up here as a new `-` line.
+SAC_DOCSTRING = [
     '"""Soft Actor-Critic with the stable-baselines3 MuJoCo settings (Table 3 of the paper).',
     'The baseline of "Why not both? Combining Bellman losses in deep reinforcement learning"',
     "(Sec. 6.2). Each critic is written as features phi_theta(s, a) and a linear head (w, b), so that",
     "`diff -u sac.py sac_doubel.py` shows what DouBel adds and nothing else.",
     "",
-    "    python sac.py --env-id Hopper-v4                     # SAC",
-    "    python sac.py --env-id Hopper-v4 --target-every 10   # SAC (T10): hard target copy every 10 steps",
-    "    python sac.py --env-id Hopper-v4 --critic-layers 3   # SAC (H3)",
-    "    python sac.py --resume runs/<run>                    # continue a stopped run exactly, from its checkpoint",
-    '    env_id: str = "Hopper-v4"',
+    "    python sac.py --env-id Walker2d-v4                     # SAC",
+    "    python sac.py --env-id Walker2d-v4 --target-every 10   # SAC (T10): hard target copy every 10 steps",
+    "    python sac.py --env-id Walker2d-v4 --critic-layers 3   # SAC (H3)",
+    "    python sac.py --resume runs/<run>                      # continue a stopped run exactly, from its checkpoint",
+]
+SAC_LOSS = [
     "    target_every: int = 0",
-    "def critic_loss(qf, data, next_actions, next_log_pi, target, alpha, gamma):",
+    "def critic_loss(qf, data, target):",
     '    """The FQE loss of one critic, (Q(s,a) - T)^2 (Alg. 2, line 3). Returns (qf_loss, Q(s,a))."""',
     "    return qf_loss, q",
-    "        qf1_loss, qf1_a_values = critic_loss(qf1, data, next_actions, next_log_pi, target, alpha, args.gamma)",
-    "        qf2_loss, qf2_a_values = critic_loss(qf2, data, next_actions, next_log_pi, target, alpha, args.gamma)",
-    "        qf_loss.backward()",
-    '            "log_alpha": log_alpha}',
-    '    optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "a_optimizer": a_optimizer}',
-    '    model_keys = ("actor", "qf1", "qf2")',
-]  # fmt: skip
+    "            qf1_loss, qf1_a_values = critic_loss(qf1, data, target)",
+    "            qf2_loss, qf2_a_values = critic_loss(qf2, data, target)",
+    "            qf_loss.backward()",
+]
+SAC_NETS = [
+    '                "log_alpha": log_alpha}',
+    '        optimizers = {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "a_optimizer": a_optimizer}',
+    '        obs = run.start(rb, nets, optimizers, model_keys=("actor", "qf1", "qf2"))',
+]
+PAIR_CHANGES = {
+    ("sac.py", "sac_doubel.py"): SAC_DOCSTRING + SAC_LOSS,
+    ("sac.py", "sac_doubel_nb.py"): SAC_DOCSTRING + SAC_LOSS + SAC_NETS,
+    ("sac.py", "sac_bc.py"): SAC_DOCSTRING + SAC_LOSS + SAC_NETS,
+    ("dqn.py", "dqn_doubel.py"): [
+        '"""DQN with the paper\'s Table 4 settings, the baseline of DouBel\'s discrete-action experiments.',
+        '"Why not both? Combining Bellman losses in deep reinforcement learning", App. A.4. The Q-network is',
+        "written as features phi_theta(s) and a linear head (w, b), one output per action, so that",
+        "    python dqn.py --env-id MinAtar/Breakout-v1   # also Asterix, Freeway, Seaquest, SpaceInvaders; "
+        "LunarLander-v3",
+        "    python dqn.py --resume runs/<run>            # continue a stopped run exactly, from its checkpoint",
+        "def dqn_loss(q_network, target_network, data, gamma):",
+        '    """The FQE loss of DQN, (Q(s,a) - T)^2 (Alg. 2 without the DouBel term). Returns (the loss, the '
+        'scalars to log)."""',
+        "    return qf_loss, {",
+        "            loss, info = dqn_loss(q_network, target_network, data, args.gamma)",
+    ],
+}  # fmt: skip
 
 
-def test_sac_bc_changes_only_its_own_lines_of_sac():
-    removed = [line[1:] for line in diff_u("sac.py", "sac_bc.py") if line.startswith("-")]
-    assert removed == SAC_BC_CHANGES, (
-        "`diff -u sac.py sac_bc.py` changes other lines of sac.py than SAC + BC's own: "
-        f"{[line for line in removed if line not in SAC_BC_CHANGES][:3]} (a shared line edited in one file only?)"
+@pytest.mark.parametrize("pair", list(PAIR_CHANGES), ids="->".join)
+def test_each_pair_diff_changes_only_the_methods_own_lines(pair):
+    removed = [line[1:] for line in diff_u(*pair) if line.startswith("-")]
+    assert removed == PAIR_CHANGES[pair], (
+        f"`diff -u {pair[0]} {pair[1]}` changes other lines of {pair[0]} than the method's own: "
+        f"{[line for line in removed if line not in PAIR_CHANGES[pair]][:3]} (a shared line edited in one file only?)"
     )
 
 

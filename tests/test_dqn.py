@@ -255,10 +255,11 @@ def test_replay_buffer_at_episode_boundaries(script, tmp_path, monkeypatch):
     steps = 40
     monkeypatch.setattr(sys, "argv", [script, "--env-id", "DQNScripted-v0", "--total-timesteps", str(steps),
                                       "--learning-starts", "1000", "--eval-every", "0", "--threads", "1"])
-    rb = runpy.run_path(str(ROOT / script), run_name="__main__")["rb"]
-    assert len(rb) == steps  # every step is stored once: nothing lost, nothing extra at the resets
-    obs, next_obs = rb.observations[:steps].numpy(), rb.next_observations[:steps].numpy()
-    dones, rewards = rb.dones[:steps].numpy(), rb.rewards[:steps].numpy()
+    runpy.run_path(str(ROOT / script), run_name="__main__")
+    rb = torch.load(only_run_dir(tmp_path) / "checkpoint.pt", weights_only=True)["replay_buffer"]  # at the run's end
+    assert rb["pos"] == steps and len(rb["observations"]) == steps  # every step stored once: none lost, none extra
+    obs, next_obs = rb["observations"].numpy(), rb["next_observations"].numpy()
+    dones, rewards = rb["dones"].numpy(), rb["rewards"].numpy()
     # no transition crosses two episodes: s' is s one step later, in the same episode
     np.testing.assert_array_equal(next_obs[:, 0], obs[:, 0])
     np.testing.assert_array_equal(next_obs[:, 1], obs[:, 1] + 1)
@@ -273,7 +274,7 @@ def test_replay_buffer_at_episode_boundaries(script, tmp_path, monkeypatch):
     # each episode starts from its reset observation
     starts = obs[:, 1] == 0
     np.testing.assert_array_equal(obs[starts, 0], np.arange(starts.sum()))
-    assert set(rb.actions[:steps].tolist()) == {0, 1}  # the actions stored are the ones taken, epsilon-greedy
+    assert set(rb["actions"].tolist()) == {0, 1}  # the actions stored are the ones taken, epsilon-greedy
 
 
 # ---------------------------------------------------------------------------------------------------------------------

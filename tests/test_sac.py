@@ -59,7 +59,7 @@ def test_doubel_term_reaches_hidden_layers_only(layers):
     qf = make_critic(sac_doubel, layers=layers)
     batch, next_actions, next_log_pi, target = random_batch(sac_doubel)
     alpha = torch.tensor(0.2, dtype=torch.float64)
-    qf_loss, doubel_loss, q = sac_doubel.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha, GAMMA, LAM)
+    qf_loss, doubel_loss, q = sac_doubel.critic_loss(qf, batch, target, next_actions, next_log_pi, alpha, GAMMA, LAM)
     head, hidden = list(qf.head.parameters()), list(qf.phi.parameters())
 
     # the head (w, b) gets exactly zero gradient from the DouBel term
@@ -76,7 +76,7 @@ def test_doubel_term_reaches_hidden_layers_only(layers):
     assert any(torch.count_nonzero(g) > 0 for g in grads(reference, head))
 
     # the FQE term is sac.py's, and its gradient is untouched by the DouBel term
-    base_loss, base_q = sac.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha, GAMMA)
+    base_loss, base_q = sac.critic_loss(qf, batch, target)
     torch.testing.assert_close(qf_loss, base_loss, rtol=0, atol=0)
     torch.testing.assert_close(q, base_q, rtol=0, atol=0)
     params = head + hidden
@@ -94,7 +94,7 @@ def test_bias_correction_reaches_hidden_layers_only_and_g_learns_from_its_own_lo
     batch, next_actions, next_log_pi, target = random_batch(sac_doubel_nb)
     alpha = torch.tensor(0.2, dtype=torch.float64)
     g_next = g(batch.next_observations)
-    qf_loss, doubel_loss, q, v_next = sac_doubel_nb.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha,
+    qf_loss, doubel_loss, q, v_next = sac_doubel_nb.critic_loss(qf, batch, target, next_actions, next_log_pi, alpha,
                                                                 GAMMA, LAM, g_next[:, 0])
     head, hidden, g_params = list(qf.head.parameters()), list(qf.phi.parameters()), list(g.parameters())
 
@@ -106,7 +106,7 @@ def test_bias_correction_reaches_hidden_layers_only_and_g_learns_from_its_own_lo
     for gr, g_ref in zip(grads(doubel_loss, hidden), grads(reference, hidden)):
         torch.testing.assert_close(gr, g_ref, rtol=1e-10, atol=1e-12)
     # the correction changes the gradient: it is not a no-op
-    plain = sac_doubel.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha, GAMMA, LAM)[1]
+    plain = sac_doubel.critic_loss(qf, batch, target, next_actions, next_log_pi, alpha, GAMMA, LAM)[1]
     assert not torch.allclose(grads(doubel_loss, hidden)[0], grads(plain, hidden)[0])
 
     # g's regression target is the critic's soft value of s', detached: g's loss moves g and nothing else
@@ -116,8 +116,7 @@ def test_bias_correction_reaches_hidden_layers_only_and_g_learns_from_its_own_lo
     assert all(torch.count_nonzero(gr) > 0 for gr in grads(g_loss, g_params))
     assert all(torch.count_nonzero(gr) == 0 for gr in grads(g_loss, head + hidden))
     # the FQE term is untouched
-    torch.testing.assert_close(qf_loss, sac.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha,
-                                                        GAMMA)[0], rtol=0, atol=0)
+    torch.testing.assert_close(qf_loss, sac.critic_loss(qf, batch, target)[0], rtol=0, atol=0)
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -293,10 +292,11 @@ def test_replay_buffer_at_episode_boundaries(script, tmp_path, monkeypatch):
     steps = 40
     monkeypatch.setattr(sys, "argv", [script, "--env-id", "DouBelScripted-v0", "--total-timesteps", str(steps),
                                       "--learning-starts", "1000", "--eval-every", "0", "--threads", "1"])
-    rb = runpy.run_path(str(ROOT / script), run_name="__main__")["rb"]
-    assert len(rb) == steps  # every step is stored once: nothing lost, nothing extra at the resets
-    obs, next_obs = rb.observations[:steps].numpy(), rb.next_observations[:steps].numpy()
-    dones, rewards = rb.dones[:steps].numpy(), rb.rewards[:steps].numpy()
+    runpy.run_path(str(ROOT / script), run_name="__main__")
+    rb = torch.load(only_run_dir(tmp_path) / "checkpoint.pt", weights_only=True)["replay_buffer"]  # at the run's end
+    assert rb["pos"] == steps and len(rb["observations"]) == steps  # every step stored once: none lost, none extra
+    obs, next_obs = rb["observations"].numpy(), rb["next_observations"].numpy()
+    dones, rewards = rb["dones"].numpy(), rb["rewards"].numpy()
     # no transition crosses two episodes: s' is s one step later, in the same episode
     np.testing.assert_array_equal(next_obs[:, 0], obs[:, 0])
     np.testing.assert_array_equal(next_obs[:, 1], obs[:, 1] + 1)

@@ -44,9 +44,7 @@ def test_model_losses_reach_features_and_models_only(layers):
     qf_target = sac_bc.SoftQNetwork(OBS_DIM, ACT_DIM, layers=layers, hidden=HIDDEN).double()  # other weights
     models = sac_bc.LinearModels(HIDDEN).double()
     batch, next_actions, next_log_pi, target = random_batch()
-    alpha = torch.tensor(0.2, dtype=torch.float64)
-    qf_loss, bc_loss, q = sac_bc.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha, GAMMA, LAM, models,
-                                             qf_target)
+    qf_loss, bc_loss, q = sac_bc.critic_loss(qf, batch, target, next_actions, LAM, models, qf_target)
     head, hidden = list(qf.head.parameters()), list(qf.phi.parameters())
     m, M, target_params = models.m.weight, models.M.weight, list(qf_target.parameters())
 
@@ -80,7 +78,7 @@ def test_model_losses_reach_features_and_models_only(layers):
     assert torch.count_nonzero(g_m) > 0 and torch.count_nonzero(g_M) > 0
 
     # the FQE term is sac.py's, it does not touch m and M, and the head learns from it alone
-    base_loss, base_q = sac.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha, GAMMA)
+    base_loss, base_q = sac.critic_loss(qf, batch, target)
     torch.testing.assert_close(qf_loss, base_loss, rtol=0, atol=0)
     torch.testing.assert_close(q, base_q, rtol=0, atol=0)
     assert all(torch.count_nonzero(g) == 0 for g in grads(qf_loss, [m, M]))
@@ -89,8 +87,7 @@ def test_model_losses_reach_features_and_models_only(layers):
         torch.testing.assert_close(g_total, g_fqe, rtol=0, atol=0)
 
     # lam scales the whole auxiliary part, and lam = 0 leaves no gradient at all
-    _, bc_zero, _ = sac_bc.critic_loss(qf, batch, next_actions, next_log_pi, target, alpha, GAMMA, 0.0, models,
-                                       qf_target)
+    _, bc_zero, _ = sac_bc.critic_loss(qf, batch, target, next_actions, 0.0, models, qf_target)
     assert bc_zero == 0
     assert all(torch.count_nonzero(g) == 0 for g in grads(bc_zero, hidden + [m, M]))
 
