@@ -87,7 +87,8 @@ def tiny_datasets(tmp_path, *names, broken=False):
     return folder
 
 
-BENCHMARKS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "common.py")
+# the scripts a user runs (the modules sweep.py imports, like common.py, have no command line of their own)
+BENCHMARKS = sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if '__name__ == "__main__"' in p.read_text())
 
 
 @pytest.mark.parametrize("script", BENCHMARKS)
@@ -131,6 +132,7 @@ def test_policy_eval_failed_runs_are_a_failure(run_script, tmp_path):
     assert not (tmp_path / "pe.md").exists()
 
 
+@pytest.mark.slow
 def test_policy_eval_report_keeps_the_runs_provenance(run_script, tmp_path):
     """Runs are stamped with their commit and machine; --report-only (by anyone, anywhere) keeps that and the notes,
     and stamps the report writer separately. The aggregate goes through rliable."""

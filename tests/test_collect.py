@@ -204,6 +204,7 @@ TINY_PPO = ["--env-id", "Hopper-v4", "--total-timesteps", 64, "--num-steps", 32,
             "--snapshot-every", 32, "--num-transitions", 20, "--max-len", 10, "--extra-steps", 5]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_default_command_never_replaces_committed_files(run_script, tmp_path):
     """From a folder holding datasets/ (the repository root), the default writes to a fresh runs/collect/ folder;
     `--out-dir datasets` is refused without --overwrite; the snapshots on disk remake the same datasets."""

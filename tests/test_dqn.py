@@ -159,6 +159,7 @@ def same_parameters(a, b):
     return all(torch.equal(a[key], b[key]) for key in a)
 
 
+@pytest.mark.slow
 def test_lam_zero_is_dqn_bit_for_bit(run_script, tmp_path):
     """dqn_doubel.py --lam 0 is dqn.py, parameter for parameter, after 300 gradient steps (batch 256) on MinAtar."""
     flags = FAST + ["--env-id", "MinAtar/Breakout-v1", "--total-timesteps", 600, "--learning-starts", 301,
@@ -180,7 +181,7 @@ TAGS = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "eval/
 
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_doubel.py"])
-@pytest.mark.parametrize("env_id", ["MinAtar/SpaceInvaders-v1", "LunarLander-v3"])
+@pytest.mark.parametrize("env_id", ["MinAtar/SpaceInvaders-v1", pytest.param("LunarLander-v3", marks=pytest.mark.slow)])
 def test_end_to_end_writes_the_documented_tags(run_script, tmp_path, script, env_id):
     result = run_script(script, *FAST, "--env-id", env_id, "--total-timesteps", 1500, "--learning-starts", 750,
                         "--batch-size", 64, "--eval-every", 750, "--log-every", 250, cwd=tmp_path)
@@ -202,6 +203,7 @@ def test_end_to_end_writes_the_documented_tags(run_script, tmp_path, script, env
         "head.weight", "head.bias"}
 
 
+@pytest.mark.slow
 def test_same_seed_same_logs(run_script, tmp_path):
     logs = []
     for i, seed in enumerate([1, 1, 2]):
@@ -317,6 +319,7 @@ def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, mes
 
 
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGUSR2])
+@pytest.mark.slow
 def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
     """Ctrl-C, a kill or SLURM's time-limit warning in the middle of a long run: the events written so far are all
     on disk, and the checkpoint is written even when SIGTERM / SIGUSR2 keeps coming (a scheduler or a process group
@@ -344,6 +347,7 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
 
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_doubel.py"])
+@pytest.mark.slow
 def test_log_every_does_not_change_training(run_script, tmp_path, script):
     """Logging reads the update's own batch and draws from no generator (epsilon-greedy uses Python's random, the
     batches torch's), nor do evaluation and checkpoints: --log-every 25 with neither, and --log-every 150 with an

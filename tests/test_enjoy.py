@@ -107,6 +107,7 @@ def rollout(path, episodes, seed, render=False):
 
 
 @pytest.mark.parametrize("family", ["sac", "dqn"])
+@pytest.mark.slow
 def test_returns_are_those_of_the_loaded_network(models, tmp_path, family):
     out, result = enjoy(models[family], "--episodes", 3, "--seed", 7, cwd=tmp_path)
     assert out.startswith(("Pendulum-v1 (sac.py", "CartPole-v1 (dqn.py"))

@@ -80,7 +80,7 @@ def test_learns_true_q_and_logs_exact_errors(algo, run_script, tmp_path):
     assert any(k.startswith("losses/") for k in scalars)
 
 
-@pytest.mark.parametrize("algo, target_every", [("tts", 1), ("bc", 20)])
+@pytest.mark.parametrize("algo, target_every", [("tts", 1), pytest.param("bc", 20, marks=pytest.mark.slow)])
 def test_other_algos_log_exact_errors(algo, target_every, run_script, tmp_path):
     """TTS (prediction = fast head) and BC with a target network: logged errors equal the numpy recomputation."""
     out = tmp_path / "out.json"
@@ -398,6 +398,7 @@ def test_divergence_stops_with_exit_3_and_keeps_the_log(run_script, tmp_path):
     assert all(np.isfinite(v) for points in scalars.values() for _, v in points)
 
 
+@pytest.mark.slow
 def test_eval_every_does_not_change_training(run_script, tmp_path):
     """Evaluation draws no training randomness: two --eval-every end with bitwise-identical networks."""
     finals = []

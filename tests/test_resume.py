@@ -49,6 +49,7 @@ def scalars_without_sps(run_dir):
 
 
 @pytest.mark.parametrize("script", ["sac_doubel.py", "dqn.py", "dqn_doubel.py"])
+@pytest.mark.slow
 def test_sigkill_then_resume_is_exact(tmp_path, script):
     straight, killed = tmp_path / "straight", tmp_path / "killed"
     straight.mkdir(), killed.mkdir()
@@ -106,6 +107,7 @@ def one_line_error(result, script, message):
             and message in lines[0])
 
 
+@pytest.mark.slow
 def test_bad_resumes_are_refused(tmp_path):
     """A truncated checkpoint, a foreign one, a missing one, a contradicting flag: one line, exit 2, nothing changed."""
     script = "dqn_doubel.py"

@@ -135,6 +135,7 @@ def assert_same_parameters(a, b):
             assert torch.equal(a[net][key], b[net][key]), f"{net}.{key} differs"
 
 
+@pytest.mark.slow
 def test_lam_zero_is_sac_bit_for_bit(run_script, tmp_path):
     """sac_doubel.py --lam 0 --target-every 0 and sac_doubel_nb.py --lam 0 are sac.py, parameter for parameter."""
     flags = FAST + ["--total-timesteps", 500, "--learning-starts", 250, "--eval-every", 0, "--target-every", 0]
@@ -191,6 +192,7 @@ def test_end_to_end_writes_the_documented_tags(run_script, tmp_path, script, ext
     assert model["script"] == script and model["args"]["env_id"] == "Hopper-v4" and model["args"]["log_every"] == 200
 
 
+@pytest.mark.slow
 def test_same_seed_same_logs(run_script, tmp_path):
     logs = []
     for i in range(2):
@@ -207,6 +209,7 @@ def test_same_seed_same_logs(run_script, tmp_path):
 
 
 @pytest.mark.parametrize("script", ["sac.py", "sac_doubel.py", "sac_doubel_nb.py"])
+@pytest.mark.slow
 def test_log_every_does_not_change_training(run_script, tmp_path, script):
     """Logging reads the update's own a', evaluation and checkpoints draw from no training generator: --log-every 50
     with no evaluation or checkpoint, and --log-every 250 with an evaluation and a checkpoint mid-run, train the same
@@ -352,6 +355,7 @@ def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, mes
 
 
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGUSR2])
+@pytest.mark.slow
 def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
     """Ctrl-C, a kill or SLURM's time-limit warning in the middle of a long run: the events written so far are all
     on disk, and the checkpoint is written even when SIGTERM / SIGUSR2 keeps coming (a scheduler or a process group
@@ -379,6 +383,7 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
     assert set(model) == {"script", "args", "actor", "qf1", "qf2"}
 
 
+@pytest.mark.slow
 def test_a_second_ctrl_c_quits_at_once_unsaved(tmp_path):
     """The first Ctrl-C is acknowledged at once and the run goes on to save; a second one (here during a long
     evaluation, before the save) quits at once: exit 130, no checkpoint, and it says so."""

@@ -147,6 +147,7 @@ def test_end_to_end_writes_the_documented_tags(default_run):
     assert model["bc1"]["M.weight"].shape == (256, 256) and model["bc2"]["m.weight"].shape == (1, 256)
 
 
+@pytest.mark.slow
 def test_lam_zero_is_sac_t10_bit_for_bit(tmp_path, default_run):
     """sac_bc.py --lam 0 (its default --target-every 10) is sac.py --target-every 10, parameter for parameter: m and M
     draw their initial weights without moving the global generator."""
@@ -158,6 +159,7 @@ def test_lam_zero_is_sac_t10_bit_for_bit(tmp_path, default_run):
         assert_same_tensors(load(default_run / "model.pt"), reference, ("qf1", "qf2"))
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_exact(tmp_path, default_run):
     """Killed after its first checkpoint and resumed, the run ends bit for bit where the default run ends: m, M and
     their Adam state are in the checkpoint."""

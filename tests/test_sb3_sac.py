@@ -9,6 +9,7 @@ pytest.importorskip("stable_baselines3")
 SCRIPT = "benchmarks/sb3_sac.py"
 
 
+@pytest.mark.slow
 def test_tiny_run_logs_sac_tags_in_one_run_folder(run_script, tmp_path):
     p = run_script(SCRIPT, "--env-id", "Pendulum-v1", "--total-timesteps", 600, "--learning-starts", 200,
                    "--eval-every", 300, "--eval-episodes", 1, "--log-every", 100, "--buffer-size", 1000,

@@ -78,6 +78,7 @@ def test_bad_flags_one_line_exit_2(flags, message, tmp_path):
     assert p.stdout == ""
 
 
+@pytest.mark.slow
 def test_dry_run_lists_every_job_seed_major(tmp_path):
     p = run_sweep("--grid", "paper", "--dry-run", "--raw-dir", tmp_path / "raw")
     assert p.returncode == 0, p.stderr
@@ -97,6 +98,7 @@ def test_dry_run_lists_every_job_seed_major(tmp_path):
     assert "--target-every 10" in jobs[1] and "--target-every" not in jobs[0]
 
 
+@pytest.mark.slow
 def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_study_alone(tmp_path):
     p = run_sweep("--variants", "SAC", "DouBel", "--envs", "Hopper-v4", "--seeds", "7", "8", "--total-timesteps",
                   "20000", "--dry-run", "--raw-dir", tmp_path / "raw")
@@ -140,6 +142,7 @@ def test_own_grid_gets_its_own_folders_and_the_defaults_leave_the_committed_stud
     assert "benchmarks/results" not in p.stdout
 
 
+@pytest.mark.slow
 def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_report(tmp_path, monkeypatch):
     p = run_sweep("--grid", "hopper-should", "lam-sweep", "hopper-should", "--dry-run", "--raw-dir", tmp_path / "raw")
     assert p.returncode == 0, p.stderr
@@ -186,6 +189,7 @@ def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_repor
     assert e.value.code == 2 and submitted == []
 
 
+@pytest.mark.slow
 def test_a_folder_holding_another_command_stops_the_runner(tmp_path):
     p = run_sweep(*tiny_args(tmp_path, "--dry-run"))
     first = next(line for line in p.stdout.splitlines() if line.startswith("todo")).split(" && ")[0][len("todo  cd "):]
@@ -221,6 +225,7 @@ def test_prepare_resumes_from_checkpoint_only_when_the_script_can(tmp_path):
     assert not resumed and not (folder / "runs").exists() and not (folder / "failed.json").exists()
 
 
+@pytest.mark.slow
 def test_killed_mid_grid_resumes_without_redoing_a_finished_run(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, str(SWEEP), *map(str, tiny_args(tmp_path, "--seeds", "1",
@@ -276,6 +281,7 @@ def children_of(pid):
 
 
 @pytest.mark.parametrize("target", ["script", "process group"])
+@pytest.mark.slow
 def test_a_script_stopped_by_a_signal_is_interrupted_not_failed_and_resumes(tmp_path, target):
     """SIGTERM to the script alone (a `kill`, a scheduler's preemption) or to the runner's whole process group
     (Ctrl-C, `timeout`, SLURM signalling every process): the script writes its checkpoint, even though the runner
@@ -334,6 +340,7 @@ def test_submitit_job_whose_script_a_signal_stopped_is_not_failed(tmp_path, monk
     assert sweep_runner.prepare(job)[1]  # the next submission resumes it
 
 
+@pytest.mark.slow
 def test_slurm_dry_run_says_what_it_submits_and_a_queued_array_is_not_submitted_twice(tmp_path, monkeypatch):
     p = run_sweep("--grid", "tiny", "--launcher", "slurm", "--slurm-partition", "cpu", "--slurm-extra", "account=me",
                   "qos=low", "--slurm-setup", "module load python", "--dry-run", "--raw-dir", tmp_path / "raw")
@@ -370,6 +377,7 @@ def test_slurm_dry_run_says_what_it_submits_and_a_queued_array_is_not_submitted_
     assert params["setup"] == ["module load x"] and params["array_parallelism"] == 256
 
 
+@pytest.mark.slow
 def test_submitit_local_executor_runs_the_grid_and_a_rerun_redoes_nothing(tmp_path):
     p = run_sweep(*tiny_args(tmp_path, "--launcher", "submitit-local", "--seeds", "2", "--workers", "2",
                              "--no-report"))
@@ -629,6 +637,7 @@ def test_an_attempt_whose_runner_was_killed_is_closed_with_its_last_write(tmp_pa
     assert "rc" not in sweep_runner.load_attempts(folder)[0]  # without a last write (reading only): left as it is
 
 
+@pytest.mark.slow
 def test_the_committed_study_page_is_what_its_committed_runs_give(tmp_path):
     """Every table row, ordering and summary of benchmarks/results/sample_efficiency.md, recomputed from the TensorBoard
     logs committed under benchmarks/results/sweep_raw: a hand edit, a stale page, or a change of the report whose page
