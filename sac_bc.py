@@ -27,6 +27,7 @@ alike (offline, benchmarks/policy_eval.py likewise gives both 1).
 """
 
 import contextlib
+import hashlib
 import io
 import math
 import os
@@ -102,6 +103,12 @@ class Args:
     """write runs/<run_name>/checkpoint.pt every N env steps, at the end and on SIGINT/SIGTERM/SIGUSR2 (0: never)"""
     resume: str | None = None
     """continue the run in this folder (runs/<run_name>) from its checkpoint.pt, exactly, with its stored flags"""
+    track: bool = False
+    """log the run to Weights & Biases too (pip install wandb): its TensorBoard scalars, flags and videos"""
+    wandb_project_name: str = "doubel"
+    """the W&B project of --track"""
+    wandb_entity: str | None = None
+    """the W&B entity (user or team) of --track; default: your W&B default entity"""
 
 
 def check_args(args):
@@ -111,8 +118,8 @@ def check_args(args):
         fail(f"--target-every must be >= 0 (0 means Polyak averaging), got {args.target_every}")
     if not 0.0 < args.tau <= 1.0:
         fail(f"--tau must be in (0, 1], got {args.tau}")
-    if args.critic_layers < 1:
-        fail(f"--critic-layers must be >= 1, got {args.critic_layers}")
+    if not 1 <= args.critic_layers <= 100:
+        fail(f"--critic-layers must be in [1, 100], got {args.critic_layers}")
     if args.lam < 0:
         fail(f"--lam must be >= 0, got {args.lam}")
     if args.bf16 and not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
@@ -418,6 +425,7 @@ def main():
 # algorithm above reaches it through `Run` (start, steps, log) and the `Recorder` that wraps the training environment.
 
 DIVERGED = 3  # exit code of a run whose values stopped being finite (2: bad input; 130/140/143: SIGINT/SIGUSR2/SIGTERM)
+UNWRITABLE = 4  # exit code of a run that could not write its outputs (a folder made read-only, a full disk)
 BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones")
 NOTED = set()
 
@@ -437,6 +445,7 @@ class Run:
         args = parse_flags(args_cls)
         self.ckpt = load_checkpoint(args.resume) if args.resume is not None else None
         self.args = args = resume_args(args_cls, self.ckpt, args.resume) if self.ckpt is not None else args
+        self.lock = lock_run_dir(args.resume) if args.resume is not None else None  # one writer per run folder
         if args.capture_video:
             os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders headless; before the first MuJoCo env is made
         env = check_args(args)
@@ -460,6 +469,9 @@ class Run:
         self.rb, self.nets, self.optimizers, self.model_keys = rb, nets, optimizers, model_keys
         self.run_dir = args.resume or make_run_dir(
             f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        self.lock = self.lock or lock_run_dir(self.run_dir)
+        if args.track:  # before the TensorBoard writer, which W&B then mirrors
+            start_wandb(args, self.run_dir)
         if args.capture_video:  # recording renders only: it draws from no generator and does not change the training
             self.eval_env = gym.wrappers.RecordVideo(self.eval_env, f"{self.run_dir}/videos", disable_logger=True,
                                                      episode_trigger=lambda episode: episode % args.eval_episodes == 0)
@@ -474,7 +486,7 @@ class Run:
         self.handlers = {s: signal.signal(s, self.on_signal) for s in (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)}
         self.writer = SummaryWriter(self.run_dir, flush_secs=10, purge_step=self.step + 1 if ckpt is not None else None)
         if ckpt is None:
-            log_flags(self.writer, args)
+            log_flags(self.writer, {**vars(args), "device": str(self.device)})
         print(f"run: {self.run_dir} (device {self.device}, {torch.get_num_threads()} threads)"
               + (f", resumed at step {self.step}" if ckpt is not None else ""))
         return obs
@@ -493,7 +505,10 @@ class Run:
                 window_step, window_time = global_step, time.time()
                 self.writer.add_scalar("charts/SPS", sps, global_step)
                 if global_step % (5 * args.log_every) == 0:
-                    print(f"step={global_step} return={self.env.last_return:.1f} SPS={sps}", flush=True)
+                    left = int((args.total_timesteps - global_step) / max(sps, 1))  # at the last window's rate
+                    print(f"step={global_step} ({global_step / args.total_timesteps:.0%}) return="
+                          f"{self.env.last_return:.1f} SPS={sps} left={left // 3600}h{left % 3600 // 60:02d}m",
+                          flush=True)
             if self.stop or (args.checkpoint_every > 0 and global_step % args.checkpoint_every == 0):
                 self.save(checkpoint=args.checkpoint_every > 0)
             if self.stop:
@@ -544,6 +559,10 @@ class Run:
         """An interrupted run keeps everything it has logged; a diverged one also its last good checkpoint."""
         if self.writer is not None:
             self.writer.close()
+        if self.args.track and self.writer is not None:
+            import wandb
+
+            wandb.finish(exit_code=0 if kind is None else 1)
         self.env.close()
         self.eval_env.close()
         for s, handler in self.handlers.items():  # a stopping run ignores a repeated SIGTERM / SIGUSR2 until it exits
@@ -551,6 +570,11 @@ class Run:
         if kind is not None and issubclass(kind, Diverged):
             print(f"{os.path.basename(__file__)}: error: diverged at step {self.step}: {error}", file=sys.stderr)
             sys.exit(DIVERGED)
+        if kind is not None and issubclass(kind, OSError):  # e.g. from save_atomic: the last good files stay
+            what = f"{error.filename}: {error.strerror}" if error.filename else str(error)
+            print(f"{os.path.basename(__file__)}: error: cannot write at step {self.step}: {what}; the last good "
+                  "checkpoint is kept", file=sys.stderr)
+            sys.exit(UNWRITABLE)
 
 
 class Recorder(gym.Wrapper):
@@ -620,11 +644,19 @@ def check_common(args):
         fail(f"--exp-name must be a plain folder name (no path separators), got '{args.exp_name}'")
     if args.checkpoint_every < 0:
         fail(f"--checkpoint-every must be >= 0 (0: no checkpoints), got {args.checkpoint_every}")
+    if args.track:
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            fail("--track logs to Weights & Biases, which is not installed: pip install wandb")
     for name in ("total_timesteps", "buffer_size", "batch_size", "eval_episodes", "log_every"):
         if getattr(args, name) <= 0:
             fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if args.learning_starts < 1 or args.eval_every < 0 or args.threads < 0:
-        fail("--learning-starts must be >= 1, --eval-every and --threads >= 0")
+    if args.learning_starts < 1 or args.eval_every < 0 or not 0 <= args.threads <= 1024:
+        fail("--learning-starts must be >= 1, --eval-every >= 0 and --threads in [0, 1024]")
+    for name, value in vars(args).items():  # sizes and counts: torch and NumPy take 64-bit integers at most
+        if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 2**62:
+            fail(f"--{name.replace('_', '-')} is too large, got {value}")
 
 
 def open_env(make_env, env_id, **kwargs):
@@ -676,11 +708,45 @@ def make_run_dir(run_name):
     fail(f"cannot create the run folder runs/{run_name}: 10000 folders of that name exist")
 
 
-def log_flags(writer, args):
-    """The flags as a text table and in the HPARAMS tab, written into this run's own events (no second run folder)."""
-    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+def lock_run_dir(run_dir):
+    """One writer per run folder: an exclusive lock on <run_dir>/.lock, held until the process exits (the OS drops it
+    when the process dies, so a killed run leaves no stale lock); a second writer is bad input, named by its pid."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX (Windows): no lock
+        return None
+    try:
+        f = open(os.path.join(run_dir, ".lock"), "a+")
+    except OSError as e:
+        fail(f"cannot write in the run folder {run_dir}: {e.strerror}")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        fail(f"{run_dir} is in use by process {f.read().strip() or '?'}: one run at a time writes to a run folder")
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
+def start_wandb(args, run_dir):
+    """--track, as CleanRL has it: a W&B run named after the run folder, the flags as its config, the TensorBoard
+    scalars synced, the videos uploaded; --resume continues the same W&B run (its id comes from the folder's name)."""
+    import wandb
+
+    name = os.path.basename(os.path.normpath(run_dir))
+    wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, name=name, config=vars(args),
+               id=hashlib.sha1(name.encode()).hexdigest()[:16], resume="allow", dir=run_dir, sync_tensorboard=True,
+               monitor_gym=args.capture_video, save_code=True)
+
+
+def log_flags(writer, flags):
+    """The flags (and the device) as a text table and in the HPARAMS tab, in this run's own events."""
+    table = "\n".join(f"|{key}|{value}|" for key, value in flags.items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    flags = {k: v if isinstance(v, (bool, int, float, str)) else str(v) for k, v in vars(args).items()}
+    flags = {k: v if isinstance(v, (bool, int, float, str)) else str(v) for k, v in flags.items()}
     for summary in hparams(flags, {"eval/episodic_return": 0.0, "charts/episodic_return": 0.0}):
         writer.file_writer.add_summary(summary)
 
@@ -721,7 +787,12 @@ def env_rngs(env):
 
 
 def save_atomic(obj, path):
-    torch.save(obj, path + ".tmp")  # then a rename: a kill or a full disk never leaves a truncated file behind
+    """Write path.tmp, then rename it: a kill or a full disk never leaves a truncated file behind."""
+    try:
+        with open(path + ".tmp", "wb") as f:
+            torch.save(obj, f)
+    except RuntimeError as e:  # torch reports a write that failed (a full disk) as a RuntimeError
+        raise OSError(f"{path}.tmp: {str(e).strip().splitlines()[-1]}") from e
     os.replace(path + ".tmp", path)
 
 

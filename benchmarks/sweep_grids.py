@@ -47,6 +47,8 @@ class Grid:
     common_flags: tuple = ()
     """flags added to every job (after the variant's and the override's)"""
     note: str = ""
+    borrows: tuple = ()
+    """(variant, grid) pairs: that variant's runs are the other grid's, the same command, read there, never rerun"""
 
 
 SAC5 = ("SAC", "SAC (T10)", "DouBel", "DouBel (NB)", "SAC + BC (T10)")
@@ -75,7 +77,10 @@ GRIDS = {
     "paper": Grid(TABLE2_COLUMNS, ("Walker2d-v4", "Ant-v4", "Hopper-v4", "Humanoid-v4", "HalfCheetah-v4"),
                   tuple(range(1, 21)), 500_000),
     # Is sac.py as strong as the library the paper built on? stable-baselines3 SAC beside walker-must's SAC runs
-    "sb3-baseline": Grid(("SAC (SB3)",), ("Walker2d-v4",), (1, 2, 3, 4, 5), 100_000),
+    "sb3-baseline": Grid(("SAC (SB3)", "SAC"), ("Walker2d-v4",), (1, 2, 3, 4, 5), 100_000,
+                         borrows=(("SAC", "walker-must"),),
+                         note="The SAC runs are walker-must's (the same commands, read from its folders); only "
+                              "stable-baselines3's are this grid's own"),
     # Table 2's budget on the environment of its largest gap; seeds 1-5 of both come before 6-8 (seed-major order)
     "walker-500k": Grid(("SAC", "DouBel"), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,
                         common_flags=("--checkpoint-every", "10000")),
@@ -176,7 +181,8 @@ def list_jobs(grid_name, grid, raw_dir, seeds=()):
                     script, flags = VARIANTS[variant]
                     label = variant + (" " + " ".join(override) if override else "")
                     vslug = slug(variant) + ("__" + slug("_".join(override)) if override else "")
-                    folder = Path(raw_dir).resolve() / grid_name / vslug / env.replace("/", "-") / f"seed{seed}"
+                    home = dict(grid.borrows).get(variant, grid_name)  # a borrowed variant's runs are elsewhere
+                    folder = Path(raw_dir).resolve() / home / vslug / env.replace("/", "-") / f"seed{seed}"
                     argv = ["--env-id", env, "--seed", str(seed), "--total-timesteps", str(grid.total_timesteps),
                             "--threads", "1", *flags, *override, *grid.common_flags]
                     jobs.append({"grid": grid_name, "variant": label, "env": env, "seed": seed, "script": script,

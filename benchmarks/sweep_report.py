@@ -163,6 +163,15 @@ def late_bellman(scalars, frac=0.5):
 # difference is not significant (on Ant, its SAC above its DouBel); the others hold for every environment.
 TABLE2_PAIRS = [("DouBel", "SAC (T10)"), ("DouBel", "SAC"), ("DouBel (NB)", "SAC"), ("SAC", "SAC (T10)")]
 OTHER_CLAIMS = [
+    # App. A.4 / Fig. 9 (20 runs each, the target replaced at every gradient step)
+    ("DQN + DouBel (lam 0.2)", "DQN + DouBel (lam 0.1)", "return", "App. A.4 / Fig. 9: \"the value of lambda = 0.2 "
+     "seems to perform best on all the tasks\""),
+    ("DQN + DouBel (lam 0.2)", "DQN + DouBel (lam 0.05)", "return", "App. A.4 / Fig. 9: \"the value of lambda = 0.2 "
+     "seems to perform best on all the tasks\""),
+    ("DQN + DouBel (lam 0.2)", "DQN", "return", "App. A.4 / Fig. 9: \"we observe on several games "
+     "improvements of DouBel over DQN\" (not on every game)"),
+    ("SAC (SB3)", "SAC", "return", "not the paper's claim but its premise: its SAC is stable-baselines3's, so "
+     "\"holds\" here would mean sac.py is significantly weaker than the library the paper built on"),
     ("DouBel", "SAC + BC (T10)", "return", "App. A.2 / Fig. 7: the model losses do not stabilise FQE at a target "
      "update of 10 the way DouBel does"),
     ("SAC (T10)", "DouBel", "bellman", "Fig. 4 / Sec. 6.2: with the fast target the Bellman error of SAC (T10) blows "
@@ -362,16 +371,29 @@ def report_grids(args):
     return [g for g in STUDY_GRIDS if any((Path(args.raw_dir) / g).glob("*/*/seed*/result.json"))] or [args.grid]
 
 
+TITLES = {
+    "dqn-a4": "# DQN with and without DouBel, the target replaced at every gradient step (App. A.4, Fig. 9)",
+    "sb3-baseline": "# sac.py beside stable-baselines3's SAC, the library the paper's SAC is (Walker2d-v4, 100K steps)",
+    "walker-500k": "# Table 2 at the paper's budget: SAC and DouBel on Walker2d-v4, 500K steps",
+    "walker-500k-h3": "# Table 2 at the paper's budget, three-layer critics: SAC (H3) and DouBel (H3) on Walker2d-v4",
+}
+
+
 def header_lines(args, command, rewritten, dirs):
     """The page's title and what every grid shares: how the runs were made, when and by what the page was written."""
+    dqn = all(VARIANTS[v][0].startswith("dqn") for g in report_grids(args) for v in GRIDS[g].variants)
+    settings = ("the paper's Table 4 settings: a 3x256 Q-network, Adam 3e-4, batch 256, 10K steps before learning, "
+                "epsilon decayed over the first 10% of the run, one gradient step per environment step, the target "
+                "replaced at every gradient step; DouBel lam 0.2" if dqn else
+                "the paper's Table 3 settings: 2x256 critics and actor, Adam 3e-4, batch 256, 10K random steps, one "
+                "gradient step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps")
     return [
-        "# Sample efficiency of SAC with a fast target, with and without DouBel (Table 2, Fig. 4, Fig. 6, App. A)",
+        TITLES.get(args.grid, "# Sample efficiency of SAC with a fast target, with and without DouBel (Table 2, "
+                   "Fig. 4, Fig. 6, App. A)"),
         "",
         "Written by `benchmarks/sweep.py` from the TensorBoard logs of the runs under "
-        f"`{args.raw_dir}` (regenerated after every finished run). Every run uses its script's defaults (the "
-        "paper's Table 3 settings: 2x256 critics and actor, Adam 3e-4, batch 256, 10K random steps, one gradient "
-        "step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps) and its variant's "
-        "flags (the table under each grid's heading); only the budget differs from the paper.",
+        f"`{args.raw_dir}` (regenerated after every finished run). Every run uses its script's defaults ({settings}) "
+        "and its variant's flags (the table under each grid's heading); only the budget differs from the paper.",
         "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
         "so they are not expected to match; the orderings are what is compared.**",
         "",
@@ -565,6 +587,61 @@ def bellman_figure(path, env, g, labels, runs):
                                              if missing else "") + ".", ""]
 
 
+def random_return_line(env, episodes=20, seed=0):
+    """The page's reference: the mean undiscounted return of uniformly random actions (DQN grids' environments)."""
+    import gymnasium as gym
+
+    if env.startswith("MinAtar/"):
+        import minatar.gym
+
+        if env not in gym.registry:
+            minatar.gym.register_envs()
+    e = gym.make(env)
+    e.action_space.seed(seed)
+    returns = []
+    for k in range(episodes):
+        e.reset(seed=seed + k)
+        done, total = False, 0.0
+        while not done:
+            _, r, terminated, truncated, _ = e.step(e.action_space.sample())
+            total, done = total + float(r), terminated or truncated
+        returns.append(total)
+    e.close()
+    m, h = mean_ci(returns)
+    return [f"A uniformly random policy scores {fmt(m, h, 1)} here (mean ± 95% t CI over {episodes} episodes, "
+            f"reset seeds {seed}-{seed + episodes - 1}; computed when the page is written).", ""]
+
+
+def losses_figure(path, env, g, labels, runs):
+    """DQN grids: the median over seeds of losses/qf_loss, losses/doubel_loss and losses/bellman_error per variant,
+    log scale (does FQE diverge at a target update of 1? App. A.4 says it did not). Returns the page's lines."""
+    import matplotlib.pyplot as plt
+
+    tags = ("losses/qf_loss", "losses/doubel_loss", "losses/bellman_error")
+    if not any(runs.get((env, lab)) for lab in labels):
+        return []
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.0))
+    for ax, tag in zip(axes, tags):
+        for i, lab in enumerate(labels):
+            curves = [dict(r[2].get(tag, [])) for r in runs.get((env, lab), [])]
+            steps = sorted(set.intersection(*(set(c) for c in curves))) if curves and all(curves) else []
+            if steps:
+                ax.plot(steps, [np.median([c[t] for c in curves]) for t in steps], color=f"C{i}",
+                        label=f"{lab} (n={len(curves)})")
+        ax.set_yscale("log")
+        ax.set_xlabel("environment steps")
+        ax.set_title(f"{env}: {tag}, median over seeds")
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return [f"![losses]({path.name})", "",
+            f"`{path.name}`: the FQE loss, the DouBel term (`lam R^2`; DQN has none) and the squared Bellman "
+            "error of the current network, each the median over the seeds at every logged step, log scale.", ""]
+
+
 def env_lines(out, g, grid, env, jobs, runs):
     """One environment of a grid: the summary, the final-return table, the orderings, the Bellman table, the
     figures (written beside the page, out)."""
@@ -594,10 +671,13 @@ def env_lines(out, g, grid, env, jobs, runs):
     table += orderings
     table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps)
     figure = f"{out.stem}_{g}_{slug(env)}"
+    dqn = all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
     return ([f"### {env}: final deterministic evaluation return", "",
-             *summary_lines(env, labels, finals, verdicts, grid.total_timesteps), *table]
+             *summary_lines(env, labels, finals, verdicts, grid.total_timesteps),
+             *(random_return_line(env) if dqn else []), *table]
             + returns_figure(out.parent / f"{figure}_returns.png", env, g, labels, runs)
-            + bellman_figure(out.parent / f"{figure}_bellman.png", env, g, labels, runs))
+            + (losses_figure(out.parent / f"{figure}_losses.png", env, g, labels, runs) if dqn else
+               bellman_figure(out.parent / f"{figure}_bellman.png", env, g, labels, runs)))
 
 
 def grid_lines(args, out, g, dirs):

@@ -172,6 +172,12 @@ class Attempt:
         if job_done(self.job):
             self.release()
             return False
+        holder = run_in_use(self.folder)
+        if holder:  # e.g. a person's --resume of this run: the script allows one writer per run folder
+            print(f"skips {self.job['variant']} {self.job['env']} seed {self.job['seed']}: its run folder is in use "
+                  f"by process {holder}", flush=True)
+            self.release()
+            return False
         written = last_write(self.folder)  # before prepare(), which may delete a half run
         self.cmd, self.resumed = prepare(self.job)
         self.attempts = load_attempts(self.folder, written)
@@ -262,6 +268,19 @@ class Attempt:
             self.lock.close()
         except (OSError, ValueError):
             pass
+
+
+def run_in_use(folder):
+    """The pid held in the lock of a run folder inside the job folder, if a live process holds that lock (the
+    training scripts hold runs/<run>/.lock for their lifetime), else None."""
+    for path in sorted(Path(folder).glob("runs/*/.lock")):
+        with open(path) as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return f.read().strip() or "?"
+            fcntl.flock(f, fcntl.LOCK_UN)
+    return None
 
 
 def made_attempts(attempts):

@@ -1,0 +1,128 @@
+"""The fenced machinery block, through its cheapest script (dqn.py on CartPole; the block is the same in all six
+training scripts): one writer per run folder, integers bounded, the progress line, the device in HPARAMS, and an
+output that cannot be written mid-run ending with one line and its exit code, the last good checkpoint kept."""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import pytest
+import torch
+from conftest import ROOT, default_signals, only_run_dir
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
+
+import dqn
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import sweep_runner  # noqa: E402
+
+ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONHASHSEED="0")
+FLAGS = ["--env-id", "CartPole-v1", "--threads", 1, "--learning-starts", 100, "--batch-size", 16, "--buffer-size",
+         1000, "--eval-every", 0, "--log-every", 100]
+
+
+def run(cwd, *args, timeout=120):
+    return subprocess.run([sys.executable, str(ROOT / "dqn.py"), *map(str, args)], cwd=cwd, env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture
+def stopped_run(tmp_path):
+    """A run stopped by SIGTERM after its first steps: it wrote its checkpoint and can be resumed."""
+    proc = subprocess.Popen([sys.executable, str(ROOT / "dqn.py"), *map(str, FLAGS), "--total-timesteps", str(10**6)],
+                            cwd=tmp_path, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
+    for line in proc.stdout:  # "run: ..." comes once the stop handler is in place; step=500 once it has learned
+        if line.startswith("step=500 "):
+            break
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    return only_run_dir(tmp_path)
+
+
+@pytest.mark.slow
+def test_a_second_writer_of_a_run_folder_is_refused_and_the_runner_skips_it(stopped_run, tmp_path, capsys):
+    lock = dqn.lock_run_dir(str(stopped_run))  # this process now writes the run
+    try:
+        result = run(tmp_path, "--resume", stopped_run.relative_to(tmp_path))
+        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
+        assert f"is in use by process {os.getpid()}" in result.stderr, result.stderr
+        # the sweep runner sees the same lock and leaves the job alone
+        assert sweep_runner.run_in_use(tmp_path) == str(os.getpid())
+    finally:
+        lock.close()  # closing the file drops the lock, as the OS does when a process dies
+    assert sweep_runner.run_in_use(tmp_path) is None
+    proc = subprocess.Popen([sys.executable, str(ROOT / "dqn.py"), "--resume", str(stopped_run)], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
+    first = next(line for line in proc.stdout if line.startswith("run: "))
+    proc.send_signal(signal.SIGTERM)
+    assert "resumed at step" in first and proc.wait(timeout=60) == 128 + signal.SIGTERM  # no stale lock: it ran
+
+
+@pytest.mark.slow
+def test_an_output_that_fails_mid_run_is_one_line_and_keeps_the_last_checkpoint(stopped_run, tmp_path):
+    before = (stopped_run / "checkpoint.pt").read_bytes()
+    step = torch.load(stopped_run / "checkpoint.pt", weights_only=True)["loop"]["global_step"]
+    (stopped_run / "checkpoint.pt.tmp").mkdir()  # the next checkpoint cannot be written
+    proc = subprocess.Popen([sys.executable, str(ROOT / "dqn.py"), "--resume", str(stopped_run)], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
+    next(line for line in proc.stdout if line.startswith("run: "))
+    proc.send_signal(signal.SIGTERM)  # saves at once
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 4, err
+    assert len(err.strip().splitlines()) == 2 and err.startswith("stopping after this step"), err  # the ack, then
+    assert err.strip().splitlines()[1].startswith("dqn.py: error: cannot write ") and "kept" in err, err
+    assert (stopped_run / "checkpoint.pt").read_bytes() == before  # the last good checkpoint, untouched
+    assert torch.load(stopped_run / "checkpoint.pt", weights_only=True)["loop"]["global_step"] == step
+
+
+@pytest.mark.parametrize("flags,message", [
+    ({"threads": 100_000_000_000}, "--threads in [0, 1024]"),
+    ({"buffer_size": 2**62}, "--buffer-size is too large"),
+    ({"total_timesteps": 2**63}, "--total-timesteps is too large"),
+])  # fmt: skip
+def test_integers_beyond_what_the_code_can_take_are_bad_input(capsys, flags, message):
+    with pytest.raises(SystemExit) as stopped:
+        dqn.check_args(dqn.Args(**flags))
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and len(err.splitlines()) == 1 and message in err, err
+
+
+def test_the_progress_line_says_how_far_and_hparams_name_the_device(tmp_path):
+    flags = FLAGS[:-2] + ["--log-every", 20]  # a progress line every 100 steps
+    result = run(tmp_path, *flags, "--total-timesteps", 200, "--no-cuda")
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"^step=100 \(50%\) return=\S+ SPS=\d+ left=\d+h\d\dm$", result.stdout, re.M), result.stdout
+    assert re.search(r"^step=200 \(100%\) .* left=0h00m$", result.stdout, re.M), result.stdout
+    acc = EventAccumulator(str(only_run_dir(tmp_path)))
+    acc.Reload()
+    session = HParamsPluginData.FromString(acc.PluginTagToContent("hparams")["_hparams_/session_start_info"])
+    assert session.session_start_info.hparams["device"].string_value == "cpu"
+
+
+@pytest.mark.slow
+def test_track_syncs_the_scalars_to_an_offline_wandb_run_and_resume_continues_it(tmp_path):
+    """--track as CleanRL has it, in W&B's offline mode: the run's TensorBoard scalars and flags reach the W&B run's
+    files, under the run folder's name; a resumed run continues the same W&B run (same id)."""
+    pytest.importorskip("wandb")
+    env = dict(ENV, WANDB_MODE="offline", WANDB_SILENT="true", WANDB_DISABLE_GIT="true")
+    args = [*FLAGS, "--total-timesteps", 600, "--checkpoint-every", 300, "--track", "--wandb-project-name", "t"]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "dqn.py"), *map(str, args)], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
+    next(line for line in proc.stdout if line.startswith("step=500 "))
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM, proc.stderr.read()
+    run_dir = only_run_dir(tmp_path)
+    result = subprocess.run([sys.executable, str(ROOT / "dqn.py"), "--resume", str(run_dir)], cwd=tmp_path, env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    files = sorted((run_dir / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len({f.name for f in files}) == 1 and len(files) == 2, files  # one W&B run id, written twice
+    data = b"".join(f.read_bytes() for f in files)
+    for needed in (b"losses/qf_loss", b"charts/episodic_return", b"wandb_project_name", run_dir.name.encode()):
+        assert needed in data, needed
