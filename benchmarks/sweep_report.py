@@ -642,6 +642,37 @@ def losses_figure(path, env, g, labels, runs):
             "error of the current network, each the median over the seeds at every logged step, log scale.", ""]
 
 
+MILESTONE_GRIDS = ("walker-500k", "walker-500k-h3")  # when does an ordering appear, if it does?
+
+
+def milestone_lines(env, labels, runs, budget, claims, parts=5):
+    """The 500K grids: eval/episodic_return at each fifth of the budget (100K, ..., 500K steps), per variant mean ±
+    95% t CI and IQM [bootstrap CI], and each return ordering's verdict there."""
+    steps = [budget * k // parts for k in range(1, parts + 1)]
+    at = {lab: {t: [v for r in runs.get((env, lab), []) for s, v in r[2].get("eval/episodic_return", []) if s == t]
+                for t in steps} for lab in labels}
+    lines = [f"#### {env}: the same statistics at each fifth of the budget", "",
+             "`eval/episodic_return` at exactly that step (runs that have logged it); mean ± 95% t CI, and IQM "
+             "[95% bootstrap CI] from 5 runs on.", "",
+             "| variant | " + " | ".join(f"{t // 1000}K" for t in steps) + " |", "|---|" + "---|" * len(steps)]
+    for lab in labels:
+        cells = []
+        for t in steps:
+            vals = at[lab][t]
+            cell = f"{fmt(*mean_ci(vals))} (n={len(vals)})" if vals else "-"
+            if len(vals) >= 5:
+                m, lo, hi = iqm_ci(vals)
+                cell += f"; IQM {num(m)} [{num(lo)}, {num(hi)}]"
+            cells.append(cell)
+        lines.append(f"| {lab} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for a, b, what, _ in claims:
+        if what == "return":
+            lines.append(f"- {a} > {b}: " + "; ".join(
+                f"{t // 1000}K {verdict(diff_ci(at[a][t], at[b][t])).split(' (')[0]}" for t in steps) + ".")
+    return lines + [""]
+
+
 def env_lines(out, g, grid, env, jobs, runs):
     """One environment of a grid: the summary, the final-return table, the orderings, the Bellman table, the
     figures (written beside the page, out)."""
@@ -669,6 +700,8 @@ def env_lines(out, g, grid, env, jobs, runs):
                   + "; ".join(diverged_notes), ""]
     orderings, verdicts = orderings_lines(env, labels, runs, finals, lates, late_counts, grid.total_timesteps)
     table += orderings
+    if g in MILESTONE_GRIDS:
+        table += milestone_lines(env, labels, runs, grid.total_timesteps, claims_for(env, labels))
     table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps)
     figure = f"{out.stem}_{g}_{slug(env)}"
     dqn = all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
