@@ -242,11 +242,13 @@ def progress_lines(grid, todo):
     return out
 
 
-def bellman_table(labels, runs_per_label, total):
+def bellman_table(labels, runs_per_label, total, dqn=False):
     """Every variant's squared Bellman error: each run's median and largest value over its second half, and its
     largest value over the whole run with the step it was logged at."""
-    out = ["`losses/bellman_error` (every `--log-every` steps, on the training batch: the mean over the two "
-           "critics of each one's squared soft Bellman residual, r + gamma (Q(s',a') - alpha log pi(a'|s')) - Q(s,a), "
+    residual = ("the squared residual r + gamma (1-d) max_a' Q(s',a') - Q(s,a) of the Q-network" if dqn else
+                "the mean over the two critics of each one's squared soft Bellman residual, r + gamma (Q(s',a') - "
+                "alpha log pi(a'|s')) - Q(s,a)")
+    out = [f"`losses/bellman_error` (every `--log-every` steps, on the training batch: {residual}, "
            "the critic bootstrapping on itself, no target network), every variant. The second half of a run is its "
            "logged steps from half of its "
            f"last logged step on (steps >= {total // 2:,} of a {total:,}-step run). A largest value far above the "
@@ -402,9 +404,10 @@ def header_lines(args, command, rewritten, dirs):
          else f"- command: `{command}`"),
         f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on top of HEAD "
         f"`{provenance()['commit']}` (the runner commits the page after it writes it)",
-        "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
-        "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
-        "100K-step run without a single gradient step.",
+        ("- Table 4 gives no batch size; the DQN scripts use 256, as the SAC experiments (Table 3)." if dqn else
+         "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
+         "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
+         "100K-step run without a single gradient step."),
         "- A run whose values stop being finite ends with the scripts' exit code 3 (diverged); the runner records "
         "it as finished (`\"diverged\": true` in its `result.json`) and the tables mark it †; its final return "
         "is its last evaluation before it diverged (which flatters the diverged variant).",
@@ -681,8 +684,10 @@ def env_lines(out, g, grid, env, jobs, runs):
              "evaluation episodes of the deterministic policy); mean ± 95% CI (Student t over seeds) and "
              "interquartile mean [95% percentile-bootstrap CI] by rliable (below 5 runs the IQM of n values "
              "is their mean or median and a bootstrap CI is close to the seeds' range, so none is shown). "
-             "With the SAC scripts' defaults an evaluation is 5 episodes every 10K steps, and learning "
-             "starts at 10K.",
+             + ("With the DQN scripts' defaults an evaluation is 10 greedy episodes every 10K steps, and learning "
+              "starts at 10K." if all(VARIANTS[v][0].startswith("dqn") for v in grid.variants) else
+              "With the SAC scripts' defaults an evaluation is 5 episodes every 10K steps, and learning "
+              "starts at 10K."),
              "",
              "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed | "
              "paper Table 2, 500K steps, mean ± 95% CI, 20 runs |", "|---|---|---|---|---|---|---|"]
@@ -702,9 +707,9 @@ def env_lines(out, g, grid, env, jobs, runs):
     table += orderings
     if g in MILESTONE_GRIDS:
         table += milestone_lines(env, labels, runs, grid.total_timesteps, claims_for(env, labels))
-    table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps)
-    figure = f"{out.stem}_{g}_{slug(env)}"
     dqn = all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
+    table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps, dqn)
+    figure = f"{out.stem}_{g}_{slug(env)}"
     return ([f"### {env}: final deterministic evaluation return", "",
              *summary_lines(env, labels, finals, verdicts, grid.total_timesteps),
              *(random_return_line(env) if dqn else []), *table]
