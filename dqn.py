@@ -20,7 +20,7 @@ import signal
 import sys
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -318,7 +318,7 @@ class Run:
 
     def __init__(self, args_cls, check_args, make_env):
         args = parse_flags(args_cls)
-        self.ckpt = load_checkpoint(args.resume) if args.resume is not None else None
+        self.ckpt = load_checkpoint(args.resume, args_cls) if args.resume is not None else None
         self.args = args = resume_args(args_cls, self.ckpt, args.resume) if self.ckpt is not None else args
         self.lock = lock_run_dir(args.resume) if args.resume is not None else None  # one writer per run folder
         if args.capture_video:
@@ -345,6 +345,8 @@ class Run:
         self.run_dir = args.resume or make_run_dir(
             f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}")
         self.lock = self.lock or lock_run_dir(self.run_dir)
+        if ckpt is not None:  # before anything is loaded or written (W&B, videos)
+            check_fits(ckpt, nets, optimizers, rb, self.env, self.eval_env, args.resume)
         if args.track:  # before the TensorBoard writer, which W&B then mirrors
             start_wandb(args, self.run_dir)
         if args.capture_video:  # recording renders only: it draws from no generator and does not change the training
@@ -693,19 +695,117 @@ def save_checkpoint(path, args, nets, optimizers, rb, loop, episode, obs, env, e
     }, path)
 
 
-def load_checkpoint(run_dir):
+def load_checkpoint(run_dir, args_cls):
     """The checkpoint of run_dir, checked; a missing, truncated, corrupt or foreign file is one line and exit 2."""
     path = os.path.join(run_dir, "checkpoint.pt")
     if not os.path.isfile(path):
         fail(f"--resume {run_dir}: no checkpoint.pt in it")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns of a foreign pickle protocol before it refuses the file
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         fail(f"--resume {run_dir}: checkpoint.pt cannot be read (truncated or corrupt?): {type(e).__name__}")
     keys = {"script", "args", "optimizers", "replay_buffer", "loop", "episode", "env_rngs", "eval_env_rngs", "rng"}
     if not isinstance(ckpt, dict) or not keys <= set(ckpt) or ckpt["script"] != os.path.basename(__file__):
         fail(f"--resume {run_dir}: checkpoint.pt was not written by {os.path.basename(__file__)}")
+    check_checkpoint(ckpt, args_cls, run_dir)
     return ckpt
+
+
+def unfit(run_dir, what):
+    fail(f"--resume {run_dir}: checkpoint.pt is not a checkpoint {os.path.basename(__file__)} can resume: {what}")
+
+
+def check_checkpoint(ckpt, args_cls, run_dir):
+    """Every key and type that the restore reads and that needs no environment, checked before one is made: the
+    flags' types, the loop's counters, the episode to replay, the replay buffer's fields and every generator state
+    (set into a scratch generator of its kind, so that a state of the wrong shape fails here)."""
+    kinds = {f.name: getattr(f.type, "__args__", (f.type,)) for f in fields(args_cls)}  # `float | None`: both
+    if not isinstance(ckpt["args"], dict):
+        unfit(run_dir, "its flags are not a dict")
+    for key, value in ckpt["args"].items():
+        if key in kinds and not any(type(value) is t or (t is float and type(value) is int) for t in kinds[key]):
+            unfit(run_dir, f"its flag {key} is {value!r}, not of the flag's type")
+    loop, episode, buffer, rng = ckpt["loop"], ckpt["episode"], ckpt["replay_buffer"], ckpt["rng"]
+    number = (int, float)
+    parts = {
+        "loop": lambda: type(loop["global_step"]) is int and loop["global_step"] >= 0 and type(
+            loop["episodic_length"]) is int and type(loop["episodic_return"]) in number and type(
+            loop["last_return"]) in number,
+        "episode": lambda: type(episode["actions"]) is list and all(
+            type(a) in (int, float, list) for a in episode["actions"]) and type(episode["seed"]) in (int, type(None))
+        and type(episode["sticky"]) in (int, type(None)) and type(episode["obs"]) in (int, float, list) and all(
+            scratch_rng(state) for state in episode["rngs"].values()),
+        "env_rngs": lambda: all(scratch_rng(state) for state in ckpt["env_rngs"].values()),
+        "eval_env_rngs": lambda: all(scratch_rng(state) for state in ckpt["eval_env_rngs"].values()),
+        "rng": lambda: scratch_rngs(rng),
+        "replay_buffer": lambda: type(buffer["pos"]) is int and type(buffer["full"]) is bool and all(
+            isinstance(buffer[k], torch.Tensor) and len(buffer[k]) == len(buffer["rewards"]) for k in BUFFER_FIELDS)
+        and 0 <= buffer["pos"] <= len(buffer["rewards"]),
+        "optimizers": lambda: all(type(o["state"]) is dict and type(o["param_groups"]) is list
+                                  for o in ckpt["optimizers"].values()),
+    }
+    for part, fits in parts.items():
+        try:
+            ok = fits()
+        except Exception:  # a missing key, a list where a dict belongs, a generator state of the wrong shape
+            ok = False
+        if not ok:
+            unfit(run_dir, f"its {part} is not what this script writes")
+
+
+def scratch_rngs(rng):
+    """Whether the stored Python, NumPy and torch generator states fit scratch generators of their kinds."""
+    random.Random().setstate((rng["python"][0], tuple(rng["python"][1]), rng["python"][2]))
+    np.random.RandomState().set_state(rng["numpy"])
+    torch.Generator().set_state(rng["torch"])
+    return type(rng["cuda"]) is list
+
+
+def scratch_rng(state):
+    """Whether a stored NumPy generator state (Gymnasium's PCG64, MinAtar's MT19937) fits a generator of its kind."""
+    if state["bit_generator"] == "MT19937":
+        np.random.RandomState().set_state(state)
+    else:
+        np.random.PCG64().state = state
+    return True
+
+
+def check_fits(ckpt, nets, optimizers, rb, env, eval_env, run_dir):
+    """The stored networks, optimizer states, replay buffer and generators against those these flags built, before
+    anything is loaded or written: a network of another shape, a moment of Adam of another shape, a buffer of
+    another width or capacity, a generator the environment does not have."""
+    for k, net in nets.items():
+        want = net.state_dict() if isinstance(net, nn.Module) else {"": net}
+        got = ckpt.get(k) if isinstance(net, nn.Module) else {"": ckpt.get(k)}
+        if not isinstance(got, dict) or set(got) != set(want) or any(
+                not isinstance(got[n], torch.Tensor) or got[n].shape != t.shape or got[n].dtype != t.dtype
+                for n, t in want.items()):
+            unfit(run_dir, f"its {k} is not the network these flags build")
+    for k, opt in optimizers.items():
+        params = [p for group in opt.param_groups for p in group["params"]]
+        stored = ckpt["optimizers"].get(k)
+        try:
+            ok = [len(g["params"]) for g in stored["param_groups"]] == [len(g["params"]) for g in opt.param_groups]
+            ok = ok and all(0 <= i < len(params) and all(isinstance(t, torch.Tensor) and t.shape in (
+                params[i].shape, ()) for t in s.values()) for i, s in stored["state"].items())
+        except Exception:
+            ok = False
+        if not ok:
+            unfit(run_dir, f"its {k} is not the state of these flags' optimizer")
+    buffer = ckpt["replay_buffer"]
+    for k in BUFFER_FIELDS:
+        mine = getattr(rb, k)
+        if buffer[k].shape[1:] != mine.shape[1:] or buffer[k].dtype != mine.dtype or len(buffer[k]) > rb.size or (
+                buffer["full"] and len(buffer[k]) != rb.size) or buffer["pos"] >= rb.size:
+            unfit(run_dir, f"its replay buffer's {k} do not fit the buffer these flags build")
+    for name, stored, rngs in (("env_rngs", ckpt["env_rngs"], env_rngs(env)), ("episode's generators",
+                               ckpt["episode"]["rngs"], env_rngs(env)), ("eval_env_rngs", ckpt["eval_env_rngs"],
+                               env_rngs(eval_env))):
+        if set(stored) != set(rngs) or any(get_rng(r)["bit_generator"] != stored[k]["bit_generator"]
+                                           for k, r in rngs.items()):
+            unfit(run_dir, f"its {name} are not those of {env.spec.id}")
 
 
 def resume_args(args_cls, ckpt, run_dir):
@@ -741,7 +841,8 @@ def restore(ckpt, nets, optimizers, rb, recorder, eval_env):
             getattr(rb, k)[: len(buffer[k])] = buffer[k]
         rb.pos, rb.full = buffer["pos"], buffer["full"]
     except (KeyError, RuntimeError, ValueError, TypeError) as e:
-        fail(f"--resume: checkpoint.pt does not match the networks these flags build: {type(e).__name__}: {e}")
+        fail(f"--resume: checkpoint.pt does not match the networks these flags build: {type(e).__name__}: "
+             + " ".join(str(e).split()))
     # The observation alone does not determine a MuJoCo state: replay the episode from its reset instead (same
     # generator states, same seed, same actions) and check that it reaches the stored observation bit for bit
     stored, env = ckpt["episode"], recorder.env
@@ -750,10 +851,13 @@ def restore(ckpt, nets, optimizers, rb, recorder, eval_env):
         set_rng(rng, stored["rngs"][k])
     if stored["sticky"] is not None:
         env.unwrapped.game.last_action = stored["sticky"]
-    obs = env.reset(seed=stored["seed"])[0]
-    for action in stored["actions"]:
-        obs = env.step(np.asarray(action, dtype=env.action_space.dtype) if isinstance(action, list) else action)[0]
-    target = np.asarray(stored["obs"], dtype=np.asarray(obs).dtype)
+    try:
+        obs = env.reset(seed=stored["seed"])[0]
+        for action in stored["actions"]:
+            obs = env.step(np.asarray(action, dtype=env.action_space.dtype) if isinstance(action, list) else action)[0]
+        target = np.asarray(stored["obs"], dtype=np.asarray(obs).dtype)
+    except Exception as e:  # an action of another shape or outside the action space
+        fail(f"--resume: checkpoint.pt's episode cannot be replayed in {env.spec.id}: {type(e).__name__}")
     if np.asarray(obs).shape != target.shape or np.asarray(obs).tobytes() != target.tobytes():
         fail(f"--resume: {env.spec.id} replays its episode to another state: it cannot be resumed mid-episode")
     recorder.episode, recorder.obs = stored, obs

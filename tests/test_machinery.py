@@ -126,3 +126,65 @@ def test_track_syncs_the_scalars_to_an_offline_wandb_run_and_resume_continues_it
     data = b"".join(f.read_bytes() for f in files)
     for needed in (b"losses/qf_loss", b"charts/episodic_return", b"wandb_project_name", run_dir.name.encode()):
         assert needed in data, needed
+
+
+def edited(ckpt, change):
+    """A deep copy of a checkpoint with one edit: change(copy) edits it in place."""
+    import copy
+
+    ckpt = copy.deepcopy(ckpt)
+    change(ckpt)
+    return ckpt
+
+
+BEFORE_ENVS = [  # (edit, what the one line names): all found by load_checkpoint, which no environment exists for
+    (lambda c: c["args"].update(seed="1"), "its flag seed is '1'"),
+    (lambda c: c["args"].update(learning_rate=None), "its flag learning_rate is None"),
+    (lambda c: c.update(loop=[]), "its loop is not"),
+    (lambda c: c["loop"].clear(), "its loop is not"),
+    (lambda c: c["loop"].update(global_step=-5), "its loop is not"),
+    (lambda c: c["episode"].pop("actions"), "its episode is not"),
+    (lambda c: c["episode"].update(actions=[[0.5], "x"]), "its episode is not"),
+    (lambda c: c["rng"].update(torch=torch.zeros(7, dtype=torch.uint8)), "its rng is not"),
+    (lambda c: c["rng"]["python"][1].pop(), "its rng is not"),
+    (lambda c: c["env_rngs"]["np_random"]["state"].pop("inc"), "its env_rngs is not"),
+    (lambda c: c["replay_buffer"].update(pos="3"), "its replay_buffer is not"),
+    (lambda c: c["replay_buffer"].update(actions=c["replay_buffer"]["actions"][:-1]), "its replay_buffer is not"),
+    (lambda c: c["optimizers"].update(optimizer=[]), "its optimizers is not"),
+]
+
+
+@pytest.mark.slow
+def test_an_edited_checkpoint_is_one_line_and_exit_2_before_any_environment(stopped_run, tmp_path, capsys):
+    """Every key, type and generator state the restore reads that needs no environment is checked in
+    load_checkpoint (in this process: no environment is ever made); what needs the networks (their shapes, Adam's
+    moments, the buffer's width) is checked before anything is loaded or written; a resume then still works."""
+    path = stopped_run / "checkpoint.pt"
+    good = torch.load(path, weights_only=True)
+    for change, message in BEFORE_ENVS:
+        torch.save(edited(good, change), path)
+        with pytest.raises(SystemExit) as stopped:
+            dqn.load_checkpoint(str(stopped_run), dqn.Args)
+        err = capsys.readouterr().err
+        assert stopped.value.code == 2 and len(err.splitlines()) == 1, err
+        assert "is not a checkpoint dqn.py can resume" in err and message in err, (message, err)
+    after_envs = [  # checked once the networks are built, before anything is loaded or written
+        (lambda c: c.update(q_network={k: v[..., :1] for k, v in c["q_network"].items()}), "its q_network is not"),
+        (lambda c: next(iter(c["optimizers"]["optimizer"]["state"].values())).update(exp_avg=torch.zeros(3)),
+         "its optimizer is not"),
+        (lambda c: c["replay_buffer"].update(observations=c["replay_buffer"]["observations"][:, :2]),
+         "replay buffer's observations do not fit"),
+    ]
+    for change, message in after_envs:
+        torch.save(edited(good, change), path)
+        result = run(tmp_path, "--resume", stopped_run)
+        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
+        assert "is not a checkpoint dqn.py can resume" in result.stderr and message in result.stderr, result.stderr
+        assert "Traceback" not in result.stderr and not (stopped_run / "videos").exists()
+    torch.save(good, path)
+    proc = subprocess.Popen([sys.executable, str(ROOT / "dqn.py"), "--resume", str(stopped_run)], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
+    first = next(line for line in proc.stdout if line.startswith("run: "))
+    proc.send_signal(signal.SIGTERM)
+    assert "resumed at step" in first and proc.wait(timeout=60) == 128 + signal.SIGTERM  # the untouched one resumes

@@ -3,6 +3,7 @@ mid-episode and between two target copies, then resumed, ends bit for bit where 
 the same scalars; a truncated checkpoint and a finished run are refused with one line and exit code 2."""
 
 import os
+import pickle
 import signal
 import subprocess
 import sys
@@ -128,6 +129,8 @@ def test_bad_resumes_are_refused(tmp_path):
     assert one_line_error(run("--lam", 0.2, "--total-timesteps", 200), script, "finished")  # stored flags: accepted
 
     path.write_bytes(good[: len(good) // 2])  # a kill or a full disk in the middle of a copy
+    assert one_line_error(run(), script, "cannot be read")
+    path.write_bytes(pickle.dumps({"a": 1}, protocol=4))  # a raw pickle: torch warns of its protocol, then refuses
     assert one_line_error(run(), script, "cannot be read")
     torch.save({"script": "dqn.py", "hello": 1}, path)
     assert one_line_error(run(), script, "not written by dqn_doubel.py")
