@@ -159,6 +159,7 @@ class Args:
     """slurm: shell lines each job runs before its script (e.g. 'module load python/3.11'), submitit's slurm_setup"""
 
 
+WARNINGS = []  # printed once every check has passed: a warning never comes before an error line
 REPORT_COMMAND = "SWEEP_REPORT_COMMAND"  # the runner's command, for the header of a report its child writes
 RUNNER_SET = ("--env-id", "--seed", "--total-timesteps", "--threads", "--resume")  # the runner sets these itself
 
@@ -223,12 +224,62 @@ def check_args(args):
             fail(f"--slurm-extra {kv}: {key} has its own flag ({OWN_SBATCH[key.replace('_', '-')]})")
     if args.launcher == "slurm" and not args.dry_run and not args.only_report and shutil.which("srun") is None:
         fail("--launcher slurm needs a SLURM cluster (no `srun` on PATH); use --dry-run to list the jobs here")
+    if not args.out_md.endswith(".md") or Path(args.out_md).is_dir():
+        fail(f"--out-md is the report's markdown file (its PNGs go beside it), got '{args.out_md}'")
+    if not (args.no_report or args.dry_run) and missing_report_libs():
+        fail(f"the report needs {', '.join(missing_report_libs())}: pip install -r requirements-dev.txt "
+             "(or pass --no-report)")
     for d in (args.raw_dir, str(Path(args.out_md).parent), args.submitit_dir):
         p = Path(d).resolve()
         while not p.exists():
             p = p.parent
         if not p.is_dir() or not os.access(p, os.W_OK):
             fail(f"cannot write under {d} ({p} is {'not a folder' if not p.is_dir() else 'not writable'})")
+
+
+def missing_report_libs():
+    """The report's statistics and plotting libraries (requirements-dev.txt, not requirements.txt) not installed."""
+    import importlib.util
+
+    return [m for m in ("matplotlib", "scipy", "rliable") if importlib.util.find_spec(m) is None]
+
+
+def check_commands(per_grid):
+    """Each distinct command of the grids (seeds aside) through its script's own parser and checks, in this process
+    (the script imported, not run): a flag that every run would refuse (`--flags checkpoint-every=-1`) is one line
+    and exit 2 here, before any run, instead of a grid of failed runs."""
+    import contextlib
+    import importlib.util
+    import io
+
+    seen, modules = set(), {}
+    for _, _, jobs in per_grid:
+        for j in jobs:
+            argv = list(j["argv"])
+            key = (j["script"], tuple(argv[:3] + argv[4:]))  # argv[3] is the seed
+            if key in seen:
+                continue
+            seen.add(key)
+            if j["script"] not in modules:
+                spec = importlib.util.spec_from_file_location(f"_checked_{len(modules)}", ROOT / j["script"])
+                modules[j["script"]] = module = importlib.util.module_from_spec(spec)
+                spec.loader.exec_module(module)
+            module, saved, err, refused = modules[j["script"]], sys.argv, io.StringIO(), False
+            if not all(hasattr(module, name) for name in ("Args", "parse_flags", "check_args")):
+                continue  # not one of our scripts (a test's stand-in): its runs check their own flags
+            try:
+                sys.argv = [j["script"], *argv]
+                with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), \
+                        warnings.catch_warnings():  # the scripts' notes ("v4 is out of date") are no news here
+                    warnings.simplefilter("ignore")
+                    module.check_args(module.parse_flags(module.Args)).close()
+            except SystemExit:
+                refused = True
+            finally:
+                sys.argv = saved
+            if refused:
+                line = (err.getvalue().strip().splitlines() or ["refused"])[-1].split("error: ", 1)[-1]
+                fail(f"{j['script']} refuses the command of {j['variant']} {j['env']} seed {j['seed']}: {line}")
 
 
 def check_action_spaces(grid):
@@ -296,8 +347,8 @@ def grid_jobs(cli, one):
     flags = list(grid.common_flags)
     every = int(flags[flags.index("--eval-every") + 1]) if "--eval-every" in flags else SCRIPTS_EVAL_EVERY
     if not args.only_report and grid.total_timesteps < every:  # a smoke test of the runner may want that
-        print(f"sweep.py: warning: --total-timesteps {grid.total_timesteps:,} is below the scripts' evaluation "
-              f"interval ({every:,} steps): no run will have an evaluation for the report", file=sys.stderr)
+        WARNINGS.append(f"sweep.py: warning: --total-timesteps {grid.total_timesteps:,} is below the scripts' "
+                        f"evaluation interval ({every:,} steps): no run will have an evaluation for the report")
     if not args.only_report:
         check_action_spaces(grid)
     args.grid = name  # a grid with another budget has its own folders, and the report covers it alone
@@ -334,12 +385,26 @@ def rewrite_report(args, grid, command):
         if p.returncode != 0:
             last = (p.stderr.strip().splitlines() or [f"exit code {p.returncode}"])[-1]
             print(f"sweep.py: the report failed ({last}); the runs go on", flush=True)
-        else:
-            print((p.stdout.strip().splitlines() or ["report written"])[-1], flush=True)
+            return last
+        print((p.stdout.strip().splitlines() or ["report written"])[-1], flush=True)
+        return None
     except Stop:
         raise
     except Exception as e:  # noqa: BLE001  (whatever sweep.py is on disk, the study goes on)
         print(f"sweep.py: the report failed ({type(e).__name__}: {e}); the runs go on", flush=True)
+        return f"{type(e).__name__}: {e}"
+
+
+def report_is_current(args, per_grid):
+    """The page exists and is newer than every finished run it covers (a report that failed, or a runner stopped
+    between a run and its report, leaves it stale: the next invocation writes it, even with no run left)."""
+    out = Path(args.out_md)
+    results = [Path(j["folder"]) / "result.json" for _, _, jobs in per_grid for j in jobs]
+    newest = max((f.stat().st_mtime for f in results if f.exists()), default=None)
+    return newest is None or (out.exists() and out.stat().st_mtime >= newest)
+
+
+REPORT_FAILURES = []  # one entry per report written after a run: None, or why it failed
 
 
 def done_hook(args, command):
@@ -347,7 +412,7 @@ def done_hook(args, command):
 
     def on_done(job):
         if not args.no_report:
-            rewrite_report(args, job["grid"], command)
+            REPORT_FAILURES.append(rewrite_report(args, job["grid"], command))
         if args.commit:
             try:
                 commit_run(args, job)
@@ -381,6 +446,10 @@ def main():
     cli = check_grid_names(parse_flags(Args))
     per_grid = [grid_jobs(cli, one) for one in cli.grid]  # (Args of one named grid, Grid, its jobs), in order
     command = os.environ.get(REPORT_COMMAND) or "python benchmarks/sweep.py " + shlex.join(sys.argv[1:])
+    if not cli.only_report:
+        check_commands(per_grid)
+    for warning in WARNINGS:
+        print(warning, file=sys.stderr)
     if cli.dry_run:
         dry_run(per_grid)
         return 0
@@ -394,6 +463,14 @@ def main():
     left = sum(not job_done(j) for j in jobs)
     print(f"sweep {' '.join(a.grid for a, _, _ in per_grid)}: {n_done} runs finished now, {n_failed} failed, {left} "
           f"of {len(jobs)} not finished ({(time.time() - t0) / 60:.1f} min)", flush=True)
+    if not args.no_report and not report_is_current(args, per_grid):  # missing or stale: written now
+        REPORT_FAILURES.append(rewrite_report(args, per_grid[-1][0].grid, command))
+        if REPORT_FAILURES[-1] is None and args.commit:
+            runner.commit_report(args)
+    if REPORT_FAILURES and REPORT_FAILURES[-1] is not None:  # the page on disk is not what the runs give
+        print(f"sweep.py: error: the report failed ({REPORT_FAILURES[-1]}); {args.out_md} is not up to date: fix "
+              "the cause and run the same command again (or with --only-report)", file=sys.stderr)
+        return 1
     if n_skipped:
         print(f"sweep.py: {n_skipped} runs not started: their script is missing or uncommitted", file=sys.stderr)
     if n_failed:

@@ -89,7 +89,10 @@ GRIDS = {
     # App. A.4 / Fig. 9: the target network replaced every gradient step (the DQN scripts' default) in every variant
     "dqn-a4": Grid(("DQN", "DQN + DouBel (lam 0.05)", "DQN + DouBel (lam 0.1)", "DQN + DouBel (lam 0.2)"),
                    ("MinAtar/Breakout-v1", "MinAtar/SpaceInvaders-v1", "LunarLander-v3"), (1, 2, 3), 100_000,
-                   common_flags=("--checkpoint-every", "10000")),
+                   common_flags=("--checkpoint-every", "10000"),
+                   note="App. A.4 names LunarLander-v2, which Gymnasium 1.x no longer has; LunarLander-v3 is the "
+                        "same task with v2's bug fixes. The paper does not say which MinAtar games Fig. 9 shows, "
+                        "nor their budget"),
     # tests: two DQN variants on CartPole, a few hundred steps
     "tiny": Grid(("DQN", "DQN + DouBel"), ("CartPole-v1",), (1, 2), 300,
                  common_flags=("--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "1",

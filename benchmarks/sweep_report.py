@@ -341,7 +341,7 @@ def summary_lines(env, labels, finals, verdicts, budget):
     out = [f"**In short** ({env}; finished runs per variant: {seeds})."]
     if verdicts:
         bellman = any("Bellman" in claim for claim, _ in verdicts)
-        out[0] += (f" Of the paper's {len(verdicts)} orderings between these variants, on the final return"
+        out[0] += (f" Of the {len(verdicts)} orderings tested below, on the final return"
                    + (" (Table 2's statistic) and the Bellman error" if bellman else "") + ": "
                    + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()
                                if c or k != list(groups)[3]) + ".")
@@ -381,6 +381,20 @@ TITLES = {
 }
 
 
+# flags that change nothing a run computes (where it writes, how often it saves, what it records besides)
+MACHINERY_FLAGS = ("--checkpoint-every", "--save-model", "--capture-video", "--exp-name", "--track",
+                   "--wandb-project-name", "--wandb-entity", "--no-cuda", "--cuda")
+
+
+def changed_flags(grid):
+    """The flags every run of `grid` adds that change what it computes (its --flags, a grid's own settings)."""
+    flags, out = list(grid.common_flags), []
+    for i, f in enumerate(flags):
+        if f.startswith("--") and f not in MACHINERY_FLAGS:
+            out += [f] + ([flags[i + 1]] if i + 1 < len(flags) and not flags[i + 1].startswith("--") else [])
+    return out
+
+
 def header_lines(args, command, rewritten, dirs):
     """The page's title and what every grid shares: how the runs were made, when and by what the page was written."""
     dqn = all(VARIANTS[v][0].startswith("dqn") for g in report_grids(args) for v in GRIDS[g].variants)
@@ -389,21 +403,31 @@ def header_lines(args, command, rewritten, dirs):
                 "replaced at every gradient step; DouBel lam 0.2" if dqn else
                 "the paper's Table 3 settings: 2x256 critics and actor, Adam 3e-4, batch 256, 10K random steps, one "
                 "gradient step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps")
+    changed = {g: changed_flags(GRIDS[g]) for g in report_grids(args)}
+    changed = {g: f for g, f in changed.items() if f}
+    defaults = (f"Every run uses its script's defaults ({settings}) and its variant's flags (the table under each "
+                "grid's heading); only the budget differs from the paper." if not changed else
+                f"The runs use their scripts' defaults ({settings}) and their variant's flags (the table under each "
+                "grid's heading), **except what these flags set, which every run of the grid adds: "
+                + "; ".join(f"grid `{g}`: `{' '.join(f)}`" for g, f in changed.items())
+                + "**; so these are not the paper's settings.")
+    commits = "--commit" in command.split()
     return [
         TITLES.get(args.grid, "# Sample efficiency of SAC with a fast target, with and without DouBel (Table 2, "
                    "Fig. 4, Fig. 6, App. A)"),
         "",
         "Written by `benchmarks/sweep.py` from the TensorBoard logs of the runs under "
-        f"`{args.raw_dir}` (regenerated after every finished run). Every run uses its script's defaults ({settings}) "
-        "and its variant's flags (the table under each grid's heading); only the budget differs from the paper.",
-        "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
-        "so they are not expected to match; the orderings are what is compared.**",
+        f"`{args.raw_dir}` (regenerated after every finished run). " + defaults,
+        ("**Fig. 9 shows curves of 20 runs per variant at a budget the paper does not state; ours are at the budget "
+         "stated per table with fewer seeds, so only the orderings are compared.**" if dqn else
+         "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
+         "so they are not expected to match; the orderings are what is compared.**"),
         "",
         (f"- runs made by `python benchmarks/sweep.py --grid <grid>{dirs}` (resumable; each run's exact command is "
          f"in its `result.json`); this page rewritten by `{command}`" if rewritten
          else f"- command: `{command}`"),
         f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on top of HEAD "
-        f"`{provenance()['commit']}` (the runner commits the page after it writes it)",
+        f"`{provenance()['commit']}`" + (" (the runner commits the page after it writes it)" if commits else ""),
         ("- Table 4 gives no batch size; the DQN scripts use 256, as the SAC experiments (Table 3)." if dqn else
          "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
          "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
@@ -438,9 +462,9 @@ def grid_runs_lines(grid, runs):
               + (f" ({VARIANT_NOTES[v]})" if v in VARIANT_NOTES else "") + " |" for v in grid.variants), ""]
 
 
-def final_row(env, lab, rs, budget):
-    """One variant's row of the final-return table: (row, final returns, (late mean, count) per run, notes on the
-    runs that diverged)."""
+def final_row(env, lab, rs, budget, paper=True):
+    """One variant's row of the final-return table (with paper: its Table 2 cell too): (row, final returns, (late
+    mean, count) per run, notes on the runs that diverged)."""
     fe = [(r[0]["seed"], final_eval(r[2])) for r in rs]
     fe = [(s, f) for s, f in fe if f is not None]
     vals = [f[1] for _, f in fe]
@@ -456,7 +480,7 @@ def final_row(env, lab, rs, budget):
     nan = any(not np.isfinite(v) for v in vals)
     row = (f"| {lab} | {len(vals)} ({','.join(str(s) for s, _ in sorted(fe))}) | "
            f"{','.join(f'{s:,}' for s in steps) or '-'} | {fmt(m, h)}{' NaN!' if nan else ''} | "
-           f"{iq_s} | {per or '-'} | {table2_cell(env, lab)} |")
+           f"{iq_s} | {per or '-'} |" + (f" {table2_cell(env, lab)} |" if paper else ""))
     return row, vals, late, notes
 
 
@@ -521,10 +545,18 @@ def orderings_lines(env, labels, runs, finals, lates, late_counts, budget):
     return lines + [""], verdicts
 
 
+def nothing_logged(what):
+    return (f"No figure: no finished run logged {what} (the losses are written every `--log-every` steps once "
+            "learning has started; these runs were shorter than that).")
+
+
 def returns_figure(path, env, g, labels, runs):
     """The learning curves: left, mean and 95% t band over the seeds; right, every run. Returns the page's lines."""
     import matplotlib.pyplot as plt
 
+    if not any(r[2].get("eval/episodic_return") for lab in labels for r in runs.get((env, lab), [])):
+        return ["No learning curves: no finished run has an evaluation (`--eval-every` is larger than the runs, "
+                "or 0).", ""]
     fig, (ax, ax_runs) = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
     seen = []  # every run's values: the band of a 2-seed mean (t = 12.7) must not set the axis
     for i, lab in enumerate(labels):
@@ -566,6 +598,8 @@ def bellman_figure(path, env, g, labels, runs):
 
     if not any(runs.get((env, lab)) for lab in labels):
         return []
+    if not any(r[2].get("losses/bellman_error") for lab in labels for r in runs.get((env, lab), [])):
+        return [nothing_logged("`losses/bellman_error`"), ""]
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for i, lab in enumerate(labels):
         for k, r in enumerate(runs.get((env, lab), [])):
@@ -623,6 +657,8 @@ def losses_figure(path, env, g, labels, runs):
     tags = ("losses/qf_loss", "losses/doubel_loss", "losses/bellman_error")
     if not any(runs.get((env, lab)) for lab in labels):
         return []
+    if not any(r[2].get(tag) for tag in tags for lab in labels for r in runs.get((env, lab), [])):
+        return [nothing_logged("`losses/qf_loss`, `losses/doubel_loss` or `losses/bellman_error`"), ""]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.0))
     for ax, tag in zip(axes, tags):
         for i, lab in enumerate(labels):
@@ -680,20 +716,24 @@ def env_lines(out, g, grid, env, jobs, runs):
     """One environment of a grid: the summary, the final-return table, the orderings, the Bellman table, the
     figures (written beside the page, out)."""
     labels = [lab for lab in dict.fromkeys(j["variant"] for j in jobs if j["env"] == env)]
+    paper = any(table2_cell(env, lab) != "-" for lab in labels)  # the DQN grids have no Table 2 column
     table = ["`eval/episodic_return` at the last evaluation of each run (the mean over the script's "
              "evaluation episodes of the deterministic policy); mean ± 95% CI (Student t over seeds) and "
              "interquartile mean [95% percentile-bootstrap CI] by rliable (below 5 runs the IQM of n values "
              "is their mean or median and a bootstrap CI is close to the seeds' range, so none is shown). "
-             + ("With the DQN scripts' defaults an evaluation is 10 greedy episodes every 10K steps, and learning "
-              "starts at 10K." if all(VARIANTS[v][0].startswith("dqn") for v in grid.variants) else
-              "With the SAC scripts' defaults an evaluation is 5 episodes every 10K steps, and learning "
-              "starts at 10K."),
+             + (f"This grid's runs add `{' '.join(changed_flags(grid))}` to their scripts' defaults."
+                if changed_flags(grid) else
+                "With the DQN scripts' defaults an evaluation is 10 greedy episodes every 10K steps, and learning "
+                "starts at 10K." if all(VARIANTS[v][0].startswith("dqn") for v in grid.variants) else
+                "With the SAC scripts' defaults an evaluation is 5 episodes every 10K steps, and learning "
+                "starts at 10K."),
              "",
-             "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed | "
-             "paper Table 2, 500K steps, mean ± 95% CI, 20 runs |", "|---|---|---|---|---|---|---|"]
+             "| variant | runs (seeds) | last eval step | mean ± 95% CI | IQM [95% CI] | per seed |"
+             + (" paper Table 2, 500K steps, mean ± 95% CI, 20 runs |" if paper else ""),
+             "|---|---|---|---|---|---|" + ("---|" if paper else "")]
     finals, lates, late_counts, diverged_notes = {}, {}, [], []
     for lab in labels:
-        row, finals[lab], late, notes = final_row(env, lab, runs.get((env, lab), []), grid.total_timesteps)
+        row, finals[lab], late, notes = final_row(env, lab, runs.get((env, lab), []), grid.total_timesteps, paper)
         table.append(row)
         lates[lab] = [m for m, _ in late]
         late_counts += [k for _, k in late]

@@ -642,3 +642,18 @@ def commit_run(args, job):
         p = git("commit", "-q", "-m", msg, "--", *paths)
     print(f"committed: {msg}" if p.returncode == 0 else f"sweep.py: git commit failed: {p.stderr.strip()}",
           flush=True)
+
+
+def commit_report(args):
+    """Commit the report and its PNGs alone (written at the end of an invocation that found it missing or stale)."""
+    out = Path(args.out_md)
+    paths = [os.path.relpath(f.resolve(), ROOT) for f in (out, *sorted(out.parent.glob(f"{out.stem}_*.png")))
+             if f.exists()]
+    if not paths or any(p.startswith("..") for p in paths):
+        return
+    msg = f"sweep: {out.name} rewritten (it was missing or older than its runs)"
+    p = git("add", "-f", "--", *paths)
+    if p.returncode == 0:
+        p = git("commit", "-q", "-m", msg, "--", *paths)
+    print(f"committed: {msg}" if p.returncode == 0 else f"sweep.py: git commit failed: {p.stderr.strip()}",
+          flush=True)

@@ -67,11 +67,16 @@ def results(tmp_path):
     (["--variants", "SAC", "--flags", "eval=5", "--dry-run"], "sac.py has no flag --eval"),  # not --eval-every
     (["--variants", "DQN", "--envs", "Hopper-v4"], "DQN (dqn.py) needs a discrete action space; Hopper-v4 has Box"),
     (["--variants", "SAC", "--envs", "CartPole-v1"], "SAC (sac.py) needs a continuous (Box) action space"),
+    (["--out-md", "{dir}", "--dry-run"], "--out-md is the report's markdown file"),
+    # --dry-run runs each script's own checks on the grid's commands: what every run would refuse stops here
+    (["--grid", "tiny", "--flags", "checkpoint-every=-1", "--dry-run"],
+     "dqn.py refuses the command of DQN CartPole-v1 seed 1: --checkpoint-every must be >= 0"),
+    (["--grid", "tiny", "--flags", "exp-name=../x", "--dry-run"], "--exp-name must be a plain folder name"),
 ])  # fmt: skip
 def test_bad_flags_one_line_exit_2(flags, message, tmp_path):
     (tmp_path / "file").write_text("a file, not a folder")
-    p = run_sweep(*[f.format(file=tmp_path / "file") for f in flags])
-    message = message.format(file=tmp_path / "file")
+    p = run_sweep(*[f.format(file=tmp_path / "file", dir=tmp_path) for f in flags])
+    message = message.format(file=tmp_path / "file", dir=tmp_path)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("sweep.py: error: ") and message in lines[0], p.stderr
@@ -411,6 +416,43 @@ def fake_run(raw, grid, variant, seed, evals, bellman, total=100_000):
     (folder / "result.json").write_text(json.dumps({"commit": "abc1234", "machine": "test machine", "wall_s": 60.0}))
 
 
+def test_the_report_libraries_are_checked_before_any_run(monkeypatch, capsys):
+    monkeypatch.setattr(sweep, "missing_report_libs", lambda: ["rliable"])
+    with pytest.raises(SystemExit) as stopped:
+        sweep.check_args(replace(sweep.Args(), grid="tiny"))
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and len(err.splitlines()) == 1, err
+    assert "the report needs rliable: pip install -r requirements-dev.txt (or pass --no-report)" in err
+    sweep.check_args(replace(sweep.Args(), grid="tiny", no_report=True))  # no report, no need of them
+
+
+@pytest.mark.slow
+def test_a_stale_report_is_written_with_no_run_left_and_a_failed_one_ends_in_an_error(tmp_path):
+    """The page is rewritten by the next invocation when it is missing or older than a finished run, even with no
+    run left to do; a report that cannot be written is exit 1 and the last line says so. The page names the flags
+    the runs added (the tiny grid's are not the defaults), says nothing of commits without --commit, and has a
+    sentence instead of a figure when no run logged a loss."""
+    raw, page = tmp_path / "raw", tmp_path / "report.md"
+    for variant in ("DQN", "DQN + DouBel"):
+        fake_run(raw, "tiny", variant, 1, [10.0, 20.0], [], total=300)
+    p = run_sweep(*tiny_args(tmp_path, "--seeds", "1"))
+    assert p.returncode == 0 and "0 runs finished now" in p.stdout, p.stdout + p.stderr
+    text = page.read_text()
+    assert "| DQN | 1 (1) | 300 | 20 (n=1) |" in text and "paper Table 2" not in text
+    assert "grid `tiny`: `--learning-starts 100 --eval-every 150 --eval-episodes 1 --buffer-size 1000" in text
+    assert "Every run uses its script's defaults" not in text and "commits the page" not in text
+    assert "No figure: no finished run logged" in text and not list(tmp_path.glob("report_*losses.png"))
+    result = next(raw.rglob("result.json"))
+    os.utime(page, (time.time() - 3600, time.time() - 3600))  # a page older than a run
+    (tmp_path / "report.md.tmp").mkdir()  # and the page cannot be written
+    p = run_sweep(*tiny_args(tmp_path, "--seeds", "1"))
+    last = p.stderr.strip().splitlines()[-1]
+    assert p.returncode == 1 and last.startswith("sweep.py: error: the report failed ("), p.stdout + p.stderr
+    (tmp_path / "report.md.tmp").rmdir()
+    p = run_sweep(*tiny_args(tmp_path, "--seeds", "1"))
+    assert p.returncode == 0 and page.stat().st_mtime >= result.stat().st_mtime, p.stdout + p.stderr
+
+
 def report_row(text, variant):
     (row,) = [line for line in text.splitlines()  # the returns table: "| variant | n (seeds) | ..."
               if line.startswith(f"| {variant} |") and re.match(r"\| [^|]+ \| \d+ \([\d,]*\) \|", line)]
@@ -487,7 +529,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert f"| SAC | Walker2d-v4 | 1 | 2000 | 3 (1) | `{'b' * 7}`, `{'c' * 7}` ✱ (bbbbbbb, ccccccc) | 2.0 |" in text
     assert "Resumed under a newer script version: SAC Walker2d-v4 seed 1." in text
     assert ("**In short** (Walker2d-v4; finished runs per variant: SAC 3, SAC (T10) 3, DouBel 3, DouBel (NB) 0, SAC + "
-            "BC (T10) 0). Of the paper's 6 orderings between these variants, on the final return (Table 2's statistic)"
+            "BC (T10) 0). Of the 6 orderings tested below, on the final return (Table 2's statistic)"
             " and the Bellman error: 3 hold (DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > "
             "DouBel's); 0 do not hold (the opposite is significant); 1 are undecided (DouBel > SAC); 2 cannot be "
             "tested yet (fewer than 2 runs on a side) (DouBel (NB) > SAC, DouBel > SAC + BC (T10)). Mean final return "
@@ -497,9 +539,9 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert re.search(r"### Walker2d-v4: final deterministic evaluation return\n\n\*\*In short\*\* \(Walker2d-v4;", text)
     # a grid whose variants the paper orders nowhere (the lam sweep) gets no "0 orderings" sentence
     assert "**In short** (Walker2d-v4; finished runs per variant: DouBel (H3) --lam 0.01 1, " in text
-    assert "Of the paper's 0" not in text
+    assert "Of the 0 orderings" not in text
     # ... but App. A.3's 0.05 > 0.1 and our reading of its two ends, on the return only, untestable with one run
-    assert ("Of the paper's 3 orderings between these variants, on the final return: 0 hold; 0 do not hold (the "
+    assert ("Of the 3 orderings tested below, on the final return: 0 hold; 0 do not hold (the "
             "opposite is significant); 0 are undecided; 3 cannot be tested yet (fewer than 2 runs on a side) (DouBel "
             "(H3) --lam 0.05 > DouBel (H3) --lam 0.1, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, DouBel (H3) "
             "--lam 0.1 > DouBel (H3) --lam 0.5)") in text
