@@ -21,6 +21,15 @@ def shown_dir(path):
     return "the repository root" if Path(path).resolve() == ROOT else f"`{path}`"
 
 
+def shown_path(path):
+    """A file as a record names it: from the repository root when it is inside it, else its name (a scratch copy's
+    folder is this machine's, not the result's)."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return Path(path).name
+
+
 def fail(message, code=2):
     """Bad input or a failed benchmark: one line on stderr, then exit (2 = bad input, before any work)."""
     print(f"{os.path.basename(sys.argv[0])}: error: {message}", file=sys.stderr)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ROOT, fail, git_commit, machine, parse_flags  # noqa: E402
+from common import ROOT, fail, git_commit, machine, parse_flags, shown_path  # noqa: E402
 
 ALL_DATASETS = (
     "Hopper.1", "Walker2d.1", "HalfCheetah.1", "Ant.1",
@@ -263,6 +263,7 @@ def run_one(args, job):
         return None
     j = json.loads(tmp.read_text())
     j["made_by"] = made_by
+    j["dataset"] = shown_path(dataset_file(args, dataset))  # from the repository root: no machine's folders
     tmp.write_text(json.dumps(j))
     tmp.rename(out)
     print(

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CLOCKED, ROOT, fail, parse_flags, provenance, run_checked, shown_dir  # noqa: E402
+from common import CLOCKED, ROOT, fail, parse_flags, provenance, run_checked, shown_dir, shown_path  # noqa: E402
 
 SB3 = "stable-baselines3 SAC"
 OURS = ("sac.py", "sac_doubel.py", "sac_doubel_nb.py")
@@ -269,7 +269,7 @@ def learning_check(args):
             scalars = read_scalars(run_dir)
         record = {"env_id": env_id, "variant": variant, "seed": seed, "wall_s": time.time() - start,
                   "command": " ".join([Path(c).name if i < 2 else c for i, c in enumerate(cmd)]),
-                  "script": str(script), "script_sha256": hashlib.sha256(script.read_bytes()).hexdigest()[:12],
+                  "script": shown_path(script), "script_sha256": hashlib.sha256(script.read_bytes()).hexdigest()[:12],
                   "provenance": provenance(), "load_average_end": os.getloadavg()[0],
                   "curves": {tag: scalars[tag] for tag in ("eval/episodic_return", "losses/bellman_error",
                                                            "losses/qf_loss", "charts/episodic_return")}}

@@ -39,6 +39,20 @@ def job_done(job):
     return (Path(job["folder"]) / "result.json").exists()
 
 
+def shown_path(path):
+    """A path as the records keep it: relative to the repository root when it is inside it (no machine's folders)."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def shown_cmd(cmd):
+    """[interpreter, script, flags...] as the records keep it: `python <script from the repository root> flags...`;
+    the interpreter's version is in the record's "python"."""
+    return ["python", shown_path(cmd[1]), *cmd[2:]]
+
+
 def stale_job(job):
     """A job folder that holds a run of another command (the grid changed, or --raw-dir mixes two studies)."""
     p = Path(job["folder"]) / "attempts.json"
@@ -181,7 +195,7 @@ class Attempt:
         written = last_write(self.folder)  # before prepare(), which may delete a half run
         self.cmd, self.resumed = prepare(self.job)
         self.attempts = load_attempts(self.folder, written)
-        self.record = {"cmd": self.cmd, "cwd": str(self.folder), "resumed": self.resumed,
+        self.record = {"cmd": shown_cmd(self.cmd), "cwd": shown_path(self.folder), "resumed": self.resumed,
                        "start": time.strftime(TIME_FORMAT, time.gmtime()),
                        **script_identity(self.job["script"]), **provenance()}
         self.attempts.append(self.record)
@@ -216,7 +230,7 @@ class Attempt:
         if rc in (0, DIVERGED):
             result = {"grid": self.job["grid"], "variant": self.job["variant"], "env": self.job["env"],
                       "seed": self.job["seed"], "script": self.job["script"], "argv": self.job["argv"],
-                      "command": " ".join(self.cmd), "commands": [a["cmd"] for a in self.attempts],
+                      "command": " ".join(shown_cmd(self.cmd)), "commands": [a["cmd"] for a in self.attempts],
                       "rc": rc, "diverged": rc == DIVERGED, "resumed": any(a["resumed"] for a in self.attempts),
                       "start": self.attempts[0]["start"], "end": self.record["end"],
                       "wall_s": run_wall_s(self.attempts),
@@ -231,8 +245,9 @@ class Attempt:
                 ckpt.unlink()
             self.release()
             return "done"
-        write_json(self.folder / "failed.json", {"command": " ".join(self.cmd), "rc": rc, "stderr_tail": lines,
-                                                 "end": self.record["end"], "wall_s": round(wall, 1)})
+        write_json(self.folder / "failed.json", {"command": " ".join(shown_cmd(self.cmd)), "rc": rc,
+                                                 "stderr_tail": lines, "end": self.record["end"],
+                                                 "wall_s": round(wall, 1)})
         self.release()
         return "failed"
 

@@ -307,3 +307,28 @@ def test_every_results_page_is_listed_in_the_results_notes():
     pages = sorted(p.name for p in (ROOT / "benchmarks" / "results").glob("*.md"))
     assert len(pages) >= 10
     assert [p for p in pages if f"](../benchmarks/results/{p})" not in notes] == []
+
+
+# an absolute path: a slash at the start of a token, then at least two path components
+ABSOLUTE_PATH = re.compile(r"""(?:^|[\s"'`(=,\[])(/[A-Za-z][\w.+-]*/[\w./+-]+)""", re.M)
+# the one a page needs: install_sizes.md measured the CPU wheel from a local wheel folder, and says so
+NAMED_ON_PURPOSE = {"benchmarks/results/install_sizes.md": {"/opt/wheels"}}
+
+
+def test_no_committed_record_names_a_folder_of_the_machine_it_was_made_on():
+    """Results pages, result.json / attempts.json, raw JSON and logs give commands from the repository root
+    (`python sac.py ...`) and the interpreter by its version: an absolute path (a virtual environment, a scratch
+    folder, a home) says where a developer worked, not how to reproduce the result."""
+    files = subprocess.run(["git", "ls-files", "benchmarks/results", "datasets/logs"], cwd=ROOT, capture_output=True,
+                           text=True, check=True).stdout.split()
+    assert len(files) > 100
+    found = {}
+    for name in files:
+        try:
+            text = (ROOT / name).read_text(encoding="utf-8")
+        except (UnicodeDecodeError, FileNotFoundError):  # TensorBoard events, PNGs
+            continue
+        paths = set(ABSOLUTE_PATH.findall(text)) - NAMED_ON_PURPOSE.get(name, set())
+        if paths:
+            found[name] = sorted(paths)[:3]
+    assert found == {}, f"{len(found)} committed records hold absolute paths, e.g. {list(found.items())[:3]}"

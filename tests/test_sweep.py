@@ -267,7 +267,7 @@ def test_killed_mid_grid_resumes_without_redoing_a_finished_run(tmp_path):
     first_part = result["attempts"][0]["wall_s"] if resumed else 0.0  # a deleted half run's time is not the run's
     assert result["wall_s"] == round(first_part + result["attempts"][1]["wall_s"], 1)
     assert len(list((second / "runs").iterdir())) == 1  # one run folder: resumed in place, or the half run deleted
-    assert result["attempts"][0]["cmd"][1:3] == [str(ROOT / "dqn_doubel.py"), "--env-id"]
+    assert result["attempts"][0]["cmd"][:3] == ["python", "dqn_doubel.py", "--env-id"]  # no machine's paths
     assert result["command"] == " ".join(result["attempts"][1]["cmd"])  # the command that finished the run
     for key in ("commit", "machine", "wall_s", "start", "end", "script_blob"):
         assert result[key], key
