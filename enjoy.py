@@ -282,10 +282,10 @@ def video_env(env, args, env_id):
 
 if __name__ == "__main__":
     args = parse_flags(Args)
-    if args.episodes <= 0:
-        fail(f"--episodes must be > 0, got {args.episodes}")
-    if args.seed < 0 or args.threads < 0:
-        fail(f"--seed and --threads must be >= 0, got {args.seed} and {args.threads}")
+    if not 0 < args.episodes <= 10**6:
+        fail(f"--episodes must be in [1, 10**6], got {args.episodes}")
+    if not 0 <= args.seed < 2**32 or not 0 <= args.threads <= 1024:  # NumPy's seeds; torch takes a C int
+        fail(f"--seed must be in [0, 2**32) and --threads in [0, 1024], got {args.seed} and {args.threads}")
     if args.capture_video and sys.platform.startswith("linux"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless MuJoCo rendering; read when mujoco is first imported
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame's rgb_array rendering (Pendulum, CartPole)

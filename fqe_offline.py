@@ -122,6 +122,9 @@ def check_args(args):
         fail(f"--tts-fast-mult must be positive, got {args.tts_fast_mult}")
     if not 0 <= args.seed < 2**32:
         fail(f"--seed must be in [0, 2^32), got {args.seed}")
+    for name in ("num_steps", "eval_every", "batch_size", "threads", "target_every"):  # 64-bit integers at most
+        if getattr(args, name) >= (1024 if name == "threads" else 2**62):
+            fail(f"--{name.replace('_', '-')} is too large, got {getattr(args, name)}")
     if not args.exp_name or "/" in args.exp_name or os.sep in args.exp_name or args.exp_name in (".", ".."):
         fail(f"--exp-name must be a plain name without path separators, got {args.exp_name!r}")
 

@@ -159,6 +159,8 @@ def bad_files(models, tmp_path):
         "zero episodes": (models["sac"], ("--episodes", 0), "--episodes"),
         "negative episodes": (models["sac"], ("--episodes", -3), "--episodes"),
         "negative seed": (models["sac"], ("--seed", -1), "--seed"),
+        "seed beyond NumPy's": (models["sac"], ("--seed", 2**32), "--seed must be in [0, 2**32)"),
+        "threads beyond a C int": (models["sac"], ("--threads", 10**11), "--threads in [0, 1024]"),
         "video dir under a file": (models["sac"], ("--capture-video", "--video-dir", tmp_path / "x.pt" / "v"),
                                    "video folder"),
     }
@@ -178,7 +180,8 @@ def bad_files(models, tmp_path):
 
 BAD = ["missing", "directory", "truncated", "text", "pickled object", "tensor", "no script or args", "unknown script",
        "no actor", "nan weights", "unknown env", "env cannot be made", "env of other spaces",
-       "discrete env for the actor", "zero episodes", "negative episodes", "negative seed", "video dir under a file"]
+       "discrete env for the actor", "zero episodes", "negative episodes", "negative seed", "seed beyond NumPy's",
+       "threads beyond a C int", "video dir under a file"]
 
 
 @pytest.mark.parametrize("case", BAD)

@@ -289,6 +289,8 @@ def test_bad_input_exits_2_before_any_work(args, expected, run_script, tmp_path)
         ({"target_every": -3}, "--target-every"),
         ({"seed": -1}, "--seed must be in [0, 2^32)"),
         ({"seed": 2**32}, "--seed must be in [0, 2^32)"),
+        ({"threads": 10**11}, "--threads is too large"),
+        ({"num_steps": 2**63}, "--num-steps is too large"),
         ({"exp_name": "/../x"}, "--exp-name must be a plain name"),
     ],
 )
