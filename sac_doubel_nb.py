@@ -447,6 +447,7 @@ class Run:
         self.lock = lock_run_dir(args.resume) if args.resume is not None else None  # one writer per run folder
         if args.capture_video:
             os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo renders headless; before the first MuJoCo env is made
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame's rgb_array frames (CartPole, LunarLander)
         env = check_args(args)
         random.seed(args.seed)
         np.random.seed(args.seed)
@@ -459,7 +460,7 @@ class Run:
         self.eval_env = open_env(make_env, args.env_id, render=args.capture_video)
         self.eval_env.reset(seed=args.seed + 10_000)
         self.eval_env.action_space.seed(args.seed + 10_000)  # never sampled; seeded so that a checkpoint is repeatable
-        self.writer, self.handlers, self.stop, self.step = None, {}, [], 0
+        self.writer, self.handlers, self.stop, self.step, self.uploaded = None, {}, [], 0, set()
 
     def start(self, rb, nets, optimizers, model_keys):
         """Create the run folder and reset the environment, or restore the checkpoint (networks and targets,
@@ -502,6 +503,7 @@ class Run:
                 self.eval_env.name_prefix = f"step{global_step}"
             yield global_step
             if global_step % args.log_every == 0:  # throughput of the last window, not since the start
+                upload_videos(self)
                 sps = int((global_step - window_step) / (time.time() - window_time))
                 window_step, window_time = global_step, time.time()
                 self.writer.add_scalar("charts/SPS", sps, global_step)
@@ -560,12 +562,13 @@ class Run:
         """An interrupted run keeps everything it has logged; a diverged one also its last good checkpoint."""
         if self.writer is not None:
             self.writer.close()
+        self.env.close()
+        self.eval_env.close()  # writes the video of an evaluation that ended the run
         if self.args.track and self.writer is not None:
             import wandb
 
+            upload_videos(self)
             wandb.finish(exit_code=0 if kind is None else 1)
-        self.env.close()
-        self.eval_env.close()
         for s, handler in self.handlers.items():  # a stopping run ignores a repeated SIGTERM / SIGUSR2 until it exits
             signal.signal(s, signal.SIG_IGN if self.stop and s != signal.SIGINT else handler)
         if kind is not None and issubclass(kind, Diverged):
@@ -739,8 +742,22 @@ def start_wandb(args, run_dir):
 
     name = os.path.basename(os.path.normpath(run_dir))
     wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, name=name, config=vars(args),
-               id=hashlib.sha1(name.encode()).hexdigest()[:16], resume="allow", dir=run_dir, sync_tensorboard=True,
-               monitor_gym=args.capture_video, save_code=True)
+               id=hashlib.sha1(name.encode()).hexdigest()[:16], resume="allow", sync_tensorboard=True,
+               save_code=True)  # W&B's own files in ./wandb, as CleanRL's: inside the run folder it would sync itself
+
+
+def upload_videos(run):
+    """--track --capture-video: hand each MP4 the evaluations have written since the last call to W&B (its own
+    monitor_gym expects Gymnasium 0.x's recorder, and a glob given to wandb.save only covers the files it finds)."""
+    folder = os.path.join(run.run_dir, "videos")
+    if not (run.args.track and run.args.capture_video and os.path.isdir(folder)):
+        return
+    import wandb
+
+    for name in sorted(set(os.listdir(folder)) - run.uploaded):
+        if name.endswith(".mp4"):
+            run.uploaded.add(name)
+            wandb.save(os.path.join(folder, name), base_path=run.run_dir, policy="now")
 
 
 def log_flags(writer, flags):

@@ -108,10 +108,14 @@ def test_the_progress_line_says_how_far_and_hparams_name_the_device(tmp_path):
 @pytest.mark.slow
 def test_track_syncs_the_scalars_to_an_offline_wandb_run_and_resume_continues_it(tmp_path):
     """--track as CleanRL has it, in W&B's offline mode: the run's TensorBoard scalars and flags reach the W&B run's
-    files, under the run folder's name; a resumed run continues the same W&B run (same id)."""
+    files, under the run folder's name, and with --capture-video every evaluation's MP4 (the last one too); a resumed
+    run continues the same W&B run (same id); W&B's folder is ./wandb, not inside the run folder it syncs."""
     pytest.importorskip("wandb")
     env = dict(ENV, WANDB_MODE="offline", WANDB_SILENT="true", WANDB_DISABLE_GIT="true")
-    args = [*FLAGS, "--total-timesteps", 600, "--checkpoint-every", 300, "--track", "--wandb-project-name", "t"]
+    i = FLAGS.index("--eval-every")
+    flags = FLAGS[:i] + FLAGS[i + 2 :]
+    args = [*flags, "--eval-every", 300, "--eval-episodes", 1, "--capture-video", "--total-timesteps", 600,
+            "--checkpoint-every", 300, "--track", "--wandb-project-name", "t"]
     proc = subprocess.Popen([sys.executable, str(ROOT / "dqn.py"), *map(str, args)], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
     next(line for line in proc.stdout if line.startswith("step=500 "))
@@ -121,8 +125,11 @@ def test_track_syncs_the_scalars_to_an_offline_wandb_run_and_resume_continues_it
     result = subprocess.run([sys.executable, str(ROOT / "dqn.py"), "--resume", str(run_dir)], cwd=tmp_path, env=env,
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    files = sorted((run_dir / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert not (run_dir / "wandb").exists()
+    files = sorted((tmp_path / "wandb").glob("offline-run-*/run-*.wandb"))
     assert len({f.name for f in files}) == 1 and len(files) == 2, files  # one W&B run id, written twice
+    videos = {p.name for p in (tmp_path / "wandb").glob("offline-run-*/files/videos/*.mp4")}
+    assert videos == {p.name for p in (run_dir / "videos").glob("*.mp4")} and len(videos) == 2, videos
     data = b"".join(f.read_bytes() for f in files)
     for needed in (b"losses/qf_loss", b"charts/episodic_return", b"wandb_project_name", run_dir.name.encode()):
         assert needed in data, needed
