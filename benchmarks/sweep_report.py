@@ -161,7 +161,9 @@ def late_bellman(scalars, frac=0.5):
 # Pairs whose order the paper reports. For the pairs in Table 2 the claimed direction is that of the paper's means for
 # the same environment (e.g. on Hopper its SAC beats its DouBel), and the evidence says where the paper's own
 # difference is not significant (on Ant, its SAC above its DouBel); the others hold for every environment.
-TABLE2_PAIRS = [("DouBel", "SAC (T10)"), ("DouBel", "SAC"), ("DouBel (NB)", "SAC"), ("SAC", "SAC (T10)")]
+TABLE2_PAIRS = [("DouBel", "SAC (T10)"), ("DouBel", "SAC"), ("DouBel (NB)", "SAC"), ("SAC", "SAC (T10)"),
+                ("DouBel (H3)", "SAC (H3)")]
+HEADLINES = [("DouBel", "SAC"), ("DouBel (H3)", "SAC (H3)")]  # the 500K grids' question, one plain sentence each
 OTHER_CLAIMS = [
     # App. A.4 / Fig. 9 (20 runs each, the target replaced at every gradient step)
     ("DQN + DouBel (lam 0.2)", "DQN + DouBel (lam 0.1)", "return", "App. A.4 / Fig. 9: \"the value of lambda = 0.2 "
@@ -684,6 +686,26 @@ def losses_figure(path, env, g, labels, runs):
 MILESTONE_GRIDS = ("walker-500k", "walker-500k-h3")  # when does an ordering appear, if it does?
 
 
+def headline_lines(env, labels, finals, budget):
+    """The 500K grids: does DouBel beat SAC at the paper's budget? One plain sentence per pair, whichever way the
+    95% Welch-t CI of the difference of mean final returns falls."""
+    out = []
+    for a, b in HEADLINES:
+        if a not in labels or b not in labels:
+            continue
+        ci = diff_ci(finals[a], finals[b])
+        where = f"on {env} at {budget:,} steps"
+        if ci is None:
+            out.append(f"**{a} against {b} {where}: not testable yet (fewer than 2 finished runs on a side).**")
+            continue
+        nums = (f"the difference of the mean final returns is {num(ci[0])}, 95% CI [{num(ci[1])}, {num(ci[2])}] "
+                f"({len(finals[a])} and {len(finals[b])} runs)")
+        out.append(f"**{a} beats {b} {where}**: {nums}." if ci[1] > 0 else
+                   f"**{b} beats {a} {where}, against the paper's Table 2**: {nums}." if ci[2] < 0 else
+                   f"**Whether {a} beats {b} {where} is undecided**: {nums}, an interval that contains 0.")
+    return out + [""] if out else []
+
+
 def milestone_lines(env, labels, runs, budget, claims, parts=5):
     """The 500K grids: eval/episodic_return at each fifth of the budget (100K, ..., 500K steps), per variant mean ±
     95% t CI and IQM [bootstrap CI], and each return ordering's verdict there."""
@@ -746,6 +768,7 @@ def env_lines(out, g, grid, env, jobs, runs):
     orderings, verdicts = orderings_lines(env, labels, runs, finals, lates, late_counts, grid.total_timesteps)
     table += orderings
     if g in MILESTONE_GRIDS:
+        table = headline_lines(env, labels, finals, grid.total_timesteps) + table
         table += milestone_lines(env, labels, runs, grid.total_timesteps, claims_for(env, labels))
     dqn = all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
     table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps, dqn)

@@ -453,6 +453,28 @@ def test_a_stale_report_is_written_with_no_run_left_and_a_failed_one_ends_in_an_
     assert p.returncode == 0 and page.stat().st_mtime >= result.stat().st_mtime, p.stdout + p.stderr
 
 
+@pytest.mark.parametrize("doubel, verdict", [
+    ([3600.0, 3700.0, 3500.0], "**DouBel beats SAC on Walker2d-v4 at 500,000 steps**"),
+    ([500.0, 600.0, 400.0], "**SAC beats DouBel on Walker2d-v4 at 500,000 steps, against the paper's Table 2**"),
+    ([1500.0, 2500.0, 2100.0], "**Whether DouBel beats SAC on Walker2d-v4 at 500,000 steps is undecided**"),
+])  # fmt: skip
+def test_the_500k_page_states_the_headline_in_one_sentence_with_its_ci(tmp_path, doubel, verdict):
+    raw, sac = tmp_path / "raw", [2000.0, 2500.0, 1500.0]
+    for variant, finals in (("SAC", sac), ("DouBel", doubel)):
+        for seed, final in enumerate(finals, 1):
+            fake_run(raw, "walker-500k", variant, seed, [final / 2, final], [10.0, 10.0], total=500_000)
+    p = run_sweep("--grid", "walker-500k", "--only-report", "--raw-dir", raw, "--out-md", tmp_path / "w.md")
+    assert p.returncode == 0, p.stderr
+    a, b = np.array(doubel), np.array(sac)  # Welch's t, computed here
+    va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 3
+    h = stats.t.ppf(0.975, (va + vb) ** 2 / (va**2 / 2 + vb**2 / 2)) * math.sqrt(va + vb)
+    d = a.mean() - b.mean()
+    text = (tmp_path / "w.md").read_text()
+    assert verdict in text, text
+    assert (f"the difference of the mean final returns is {d:.0f}, 95% CI [{d - h:.0f}, {d + h:.0f}] (3 and 3 runs)"
+            in text)
+
+
 def report_row(text, variant):
     (row,) = [line for line in text.splitlines()  # the returns table: "| variant | n (seeds) | ..."
               if line.startswith(f"| {variant} |") and re.match(r"\| [^|]+ \| \d+ \([\d,]*\) \|", line)]
