@@ -93,9 +93,12 @@ def main(args):
            f"Commit `{prov['commit']}`; {prov['machine']}; Python {prov['python']}, torch {prov['torch']}; "
            f"{prov['date']}; 1-minute load average {load:.2f} at the start, {os.getloadavg()[0]:.2f} at the end.", "",
            "Each command ran once, seed 1, one thread, from a fresh folder. CPU time is user + sys of the process;",
-           "wall time is what this machine took, with whatever else it was running.", "",
-           "| script | smoke command | CPU time (wall time) |", "|---|---|---|"]
-    out += [f"| {name} | `{command}` | {cpu:.0f} s ({wall:.0f} s) |" for name, command, cpu, wall in rows]
+           "wall time is what this machine took, with whatever else it was running. Machines differ in speed; the",
+           "last column, each command's CPU time over SAC's on the same machine, is what carries over to another.", "",
+           "| script | smoke command | CPU time (wall time) | CPU time relative to SAC's |", "|---|---|---|---|"]
+    sac_cpu = rows[0][2]  # SMOKE starts with SAC
+    out += [f"| {name} | `{command}` | {cpu:.0f} s ({wall:.0f} s) | {cpu / sac_cpu:.2f} |"
+            for name, command, cpu, wall in rows]
     if rate is not None:
         hours = (1_000_000 - 10_000) / rate / 3600
         out += ["", f"`python {' '.join(RATE_CMD)}`: {rate:.0f} environment steps per CPU-second between steps 2000 "
