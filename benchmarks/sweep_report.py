@@ -408,7 +408,8 @@ def header_lines(args, command, rewritten, dirs):
     changed = {g: changed_flags(GRIDS[g]) for g in report_grids(args)}
     changed = {g: f for g, f in changed.items() if f}
     defaults = (f"Every run uses its script's defaults ({settings}) and its variant's flags (the table under each "
-                "grid's heading); only the budget differs from the paper." if not changed else
+                "grid's heading)" + ("." if all(GRIDS[g].total_timesteps == 500_000 for g in report_grids(args))
+                                     else "; only the budget differs from the paper.") if not changed else
                 f"The runs use their scripts' defaults ({settings}) and their variant's flags (the table under each "
                 "grid's heading), **except what these flags set, which every run of the grid adds: "
                 + "; ".join(f"grid `{g}`: `{' '.join(f)}`" for g, f in changed.items())
@@ -422,6 +423,9 @@ def header_lines(args, command, rewritten, dirs):
         f"`{args.raw_dir}` (regenerated after every finished run). " + defaults,
         ("**Fig. 9 shows curves of 20 runs per variant at a budget the paper does not state; ours are at the budget "
          "stated per table with fewer seeds, so only the orderings are compared.**" if dqn else
+         "**The paper's Table 2 is at 500K environment steps, this page's budget, with 20 seeds to our fewer: its "
+         "numbers stand beside ours, and its orderings are tested.**"
+         if all(GRIDS[g].total_timesteps == 500_000 for g in report_grids(args)) else
          "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
          "so they are not expected to match; the orderings are what is compared.**"),
         "",
@@ -847,7 +851,8 @@ def write_report(args, command, rewritten):
     lines = header_lines(args, command, rewritten, dirs)
     for g in report_grids(args):
         lines += grid_lines(args, out, g, dirs)
-    lines += other_grids_lines(dirs)
+    if set(report_grids(args)) <= set(STUDY_GRIDS):  # the 100K study's page; the other pages give their own command
+        lines += other_grids_lines(dirs)
     tmp = Path(str(out) + ".tmp")
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, out)
