@@ -14,7 +14,10 @@ OMP_NUM_THREADS=1, started in its own job folder `<raw-dir>/<grid>/<variant>/<en
   of stderr) and is tried again, from scratch, by the next invocation; the runner exits 1 at the end when any run
   failed or was stopped from outside.
 `result.json` holds the exact command(s) of every attempt, the commit and the script's git blob, the machine, the
-wall time, the exit code, the start and end dates and whether the run was resumed.
+wall time, the exit code, the start and end dates and whether the run was resumed. Commands and folders are written
+from the repository root (`python sac.py --env-id ...`, `"cwd": "benchmarks/results/sweep_raw/..."`) and the
+interpreter by its version, so that no record names a folder of the machine it ran on; `python sac.py ...` run from
+the repository root repeats a run (its `runs/` folder then lands there).
 
 Launchers: `local` (default) runs --workers subprocesses at a time on this machine; `slurm` submits the grid as a
 job array through submitit: 90 s before a job's time limit SLURM sends SIGUSR2 to the job and its script, which
