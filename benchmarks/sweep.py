@@ -12,7 +12,7 @@ OMP_NUM_THREADS=1, started in its own job folder `<raw-dir>/<grid>/<variant>/<en
   invocation resumes it (a SIGKILL from outside the runner, e.g. the out-of-memory killer, is a failure);
 - a failed one (any other exit code but 0 and 3, diverged) leaves `failed.json` (command, exit code, last 20 lines
   of stderr) and is tried again, from scratch, by the next invocation; the runner exits 1 at the end when any run
-  failed or was stopped from outside.
+  failed or was stopped from outside, or when the report could not be written (its last line says why).
 `result.json` holds the exact command(s) of every attempt, the commit and the script's git blob, the machine, the
 wall time, the exit code, the start and end dates and whether the run was resumed. Commands and folders are written
 from the repository root (`python sac.py --env-id ...`, `"cwd": "benchmarks/results/sweep_raw/..."`) and the
@@ -26,7 +26,8 @@ which the script writes its checkpoint too, and the cluster's requeue (PreemptMo
 the grid resumes it. `submitit-local` is the same submitit code path on this machine (submitit's LocalExecutor),
 which is how CI tests the cluster path.
 
-After each finished run (and with --only-report) the report is rewritten from the runs' TensorBoard logs:
+After each finished run (and with --only-report, and at the end of any invocation that finds the page missing or
+older than a finished run) the report is rewritten from the runs' TensorBoard logs:
 benchmarks/results/sample_efficiency.md and its PNGs (final deterministic evaluation return per variant, mean and
 95% t CI, IQM with rliable's bootstrap CI, the paper's Table 2 beside it, learning curves, squared Bellman error,
 the paper's orderings marked holds / does not hold / undecided).
