@@ -203,6 +203,7 @@ def main(args):
             new[script] = Path(args.current or ROOT / script).read_bytes()  # read once: edits later don't count
         except OSError as e:
             fail(f"cannot read {args.current or ROOT / script}: {e.strerror}")
+    prov = provenance()  # the commit whose scripts were just read (later edits of the tree do not count)
     if args.out_md:
         try:
             Path(args.out_md).touch()
@@ -222,7 +223,6 @@ def main(args):
     wall = time.time() - t0
     print(f"{'all identical' if ok else 'NOT identical'}: {len(results)} cases against {args.base}, {wall:.0f} s")
     if args.out_md:
-        prov = provenance()
         rows = "\n".join(f"| `{label}` | {line} |" for label, line in results)
         Path(args.out_md).write_text(
             f"# Bitwise check against `{args.base}`\n\n`python benchmarks/bitwise_check.py --base {args.base} "
