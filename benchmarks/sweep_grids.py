@@ -84,21 +84,24 @@ GRIDS = {
     # Table 2's budget on the environment of its largest gap; seeds 1-5 of both come before 6-8 (seed-major order)
     "walker-500k": Grid(("SAC", "DouBel"), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,
                         common_flags=("--checkpoint-every", "10000"),
-                        note="Seed 1 of both started on script blobs of b0abd36 (its tree dirty only in README.md); "
+                        note="Seed 1 of both started on the scripts of b0abd36 (its tree dirty only in README.md); "
                              "runs resumed under a newer script version (✱ in the last table) cross versions that "
-                             "`python benchmarks/bitwise_check.py --base 6a214cf` found to compute the same, bit for "
-                             "bit (checkpoints, models, every logged scalar but SPS), at 5e541d9"),
+                             "`python benchmarks/bitwise_check.py --base b0abd36` found to compute the same, bit for "
+                             "bit (checkpoints, models, every logged scalar but SPS): "
+                             "[bitwise_check.md](bitwise_check.md)"),
     "walker-500k-h3": Grid(("DouBel (H3)", "SAC (H3)"), ("Walker2d-v4",), (1, 2, 3, 4, 5), 500_000,
                            common_flags=("--checkpoint-every", "10000")),
     # App. A.4 / Fig. 9: the target network replaced every gradient step (the DQN scripts' default) in every variant
     "dqn-a4": Grid(("DQN", "DQN + DouBel (lam 0.05)", "DQN + DouBel (lam 0.1)", "DQN + DouBel (lam 0.2)"),
                    ("MinAtar/Breakout-v1", "MinAtar/SpaceInvaders-v1", "LunarLander-v3"), (1, 2, 3), 100_000,
                    common_flags=("--checkpoint-every", "10000"),
-                   note="Runs resumed under a newer script version (✱ in the last table) cross versions that "
-                        "`python benchmarks/bitwise_check.py --base 6a214cf` found to compute the same, bit for bit, "
-                        "at 5e541d9. App. A.4 names LunarLander-v2, which Gymnasium 1.x no longer has; "
-                        "LunarLander-v3 is the same task with v2's bug fixes. The paper does not say which MinAtar "
-                        "games Fig. 9 shows, nor their budget"),
+                   note="DQN seed 1 ran on the scripts of 6a214cf, the later runs on those of b0abd36 or newer; "
+                        "`python benchmarks/bitwise_check.py --base 6a214cf` and `--base b0abd36` found every "
+                        "version to compute the same, bit for bit "
+                        "([bitwise_check_6a214cf.md](bitwise_check_6a214cf.md), [bitwise_check.md](bitwise_check.md)). "
+                        "App. A.4 names LunarLander-v2, which Gymnasium 1.x no longer has; LunarLander-v3 is the same "
+                        "task with v2's bug fixes. The paper does not say which MinAtar games Fig. 9 shows, nor their "
+                        "budget"),
     # tests: two DQN variants on CartPole, a few hundred steps
     "tiny": Grid(("DQN", "DQN + DouBel"), ("CartPole-v1",), (1, 2), 300,
                  common_flags=("--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "1",

@@ -115,6 +115,7 @@ def curve_band(runs, tag):
 
 
 def table2_cell(env, variant):
+    variant = {"SAC (SB3)": "SAC"}.get(variant, variant)  # the paper's SAC is stable-baselines3's
     base = env.split("-")[0]
     row = PAPER_TABLE2.get(base)
     if row is None or variant not in TABLE2_COLUMNS:
@@ -251,8 +252,8 @@ def bellman_table(labels, runs_per_label, total, dqn=False):
                 "the mean over the two critics of each one's squared soft Bellman residual, r + gamma (Q(s',a') - "
                 "alpha log pi(a'|s')) - Q(s,a)")
     out = [f"`losses/bellman_error` (every `--log-every` steps, on the training batch: {residual}, "
-           "the critic bootstrapping on itself, no target network), every variant. The second half of a run is its "
-           "logged steps from half of its "
+           "the critic bootstrapping on itself, no target network), every variant that logs it. The second half of "
+           "a run is its logged steps from half of its "
            f"last logged step on (steps >= {total // 2:,} of a {total:,}-step run). A largest value far above the "
            "second half's is a transient (its step says when), not a lasting divergence.", "",
            "| variant | runs | second half: geometric mean over runs of each run's median | per seed: median, "
@@ -400,16 +401,19 @@ def changed_flags(grid):
 def header_lines(args, command, rewritten, dirs):
     """The page's title and what every grid shares: how the runs were made, when and by what the page was written."""
     dqn = all(VARIANTS[v][0].startswith("dqn") for g in report_grids(args) for v in GRIDS[g].variants)
-    settings = ("the paper's Table 4 settings: a 3x256 Q-network, Adam 3e-4, batch 256, 10K steps before learning, "
+    settings = ("Table 4's settings where it gives them: a 3x256 Q-network, Adam 3e-4, 10K steps before learning, "
                 "epsilon decayed over the first 10% of the run, one gradient step per environment step, the target "
-                "replaced at every gradient step; DouBel lam 0.2" if dqn else
+                "replaced at every gradient step, DouBel lam 0.2; the batch of 256, the games and the budget are "
+                "ours" if dqn else
                 "the paper's Table 3 settings: 2x256 critics and actor, Adam 3e-4, batch 256, 10K random steps, one "
                 "gradient step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps")
     changed = {g: changed_flags(GRIDS[g]) for g in report_grids(args)}
     changed = {g: f for g, f in changed.items() if f}
+    at_500k = all(GRIDS[g].total_timesteps == 500_000 for g in report_grids(args))
+    seeds = max(len(GRIDS[g].seeds) for g in report_grids(args))
     defaults = (f"Every run uses its script's defaults ({settings}) and its variant's flags (the table under each "
-                "grid's heading)" + ("." if all(GRIDS[g].total_timesteps == 500_000 for g in report_grids(args))
-                                     else "; only the budget differs from the paper.") if not changed else
+                "grid's heading)" + ("." if dqn or at_500k else "; only the budget differs from the paper.")
+                if not changed else
                 f"The runs use their scripts' defaults ({settings}) and their variant's flags (the table under each "
                 "grid's heading), **except what these flags set, which every run of the grid adds: "
                 + "; ".join(f"grid `{g}`: `{' '.join(f)}`" for g, f in changed.items())
@@ -423,9 +427,8 @@ def header_lines(args, command, rewritten, dirs):
         f"`{args.raw_dir}` (regenerated after every finished run). " + defaults,
         ("**Fig. 9 shows curves of 20 runs per variant at a budget the paper does not state; ours are at the budget "
          "stated per table with fewer seeds, so only the orderings are compared.**" if dqn else
-         "**The paper's Table 2 is at 500K environment steps, this page's budget, with 20 seeds to our fewer: its "
-         "numbers stand beside ours, and its orderings are tested.**"
-         if all(GRIDS[g].total_timesteps == 500_000 for g in report_grids(args)) else
+         f"**The paper's Table 2 is at 500K environment steps, this page's budget, with 20 seeds to our {seeds}: "
+         "its numbers stand beside ours, and its orderings are tested.**" if at_500k else
          "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
          "so they are not expected to match; the orderings are what is compared.**"),
         "",
@@ -435,6 +438,8 @@ def header_lines(args, command, rewritten, dirs):
         f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on top of HEAD "
         f"`{provenance()['commit']}`" + (" (the runner commits the page after it writes it)" if commits else ""),
         ("- Table 4 gives no batch size; the DQN scripts use 256, as the SAC experiments (Table 3)." if dqn else
+         "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
+         "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses)." if at_500k else
          "- Table 3 prints the burn-in as `10e+4` and the replay size as `10e+6`; the scripts read them as 1e4 and "
          "1e6 (stable-baselines3's MuJoCo values, which Sec. 6.2 says it uses); a literal 1e5 burn-in would leave a "
          "100K-step run without a single gradient step."),
@@ -451,16 +456,25 @@ def grid_runs_lines(grid, runs):
     commits = sorted({a.get("commit", "?") for rs in runs.values() for r in rs
                       for a in (made_attempts(r[1]["attempts"]) if r[1].get("attempts") else [r[1]])})
     machines = sorted({r[1]["machine"] for rs in runs.values() for r in rs})
+    per_variant = {}
+    for (_, v), rs in runs.items():
+        per_variant.setdefault(v, set()).update(r[1]["machine"] for r in rs)
+    where = (f"- machine(s): {'; '.join(machines)}; one torch thread per run" if len(machines) <= 1 else
+             "- machines, per variant: " + "; ".join(f"{v}: {', '.join(sorted(m))}" for v, m in per_variant.items())
+             + "; one torch thread per run (the wall times below are not a speed comparison between variants)")
     walls = [run_wall_s(r[1]["attempts"]) if "attempts" in r[1] else r[1]["wall_s"] for rs in runs.values()
              for r in rs]
     dirty = dirty_scripts_line([r[1] for rs in runs.values() for r in rs]) if any(
         c.endswith("+dirty") for c in commits) else ""
-    return [f"- runs made at commit(s): {', '.join(f'`{c}`' for c in commits)}{dirty}",
-            f"- machine(s): {'; '.join(machines)}; one torch thread per run",
+    return [f"- runs made at commit(s): {', '.join(f'`{c}`' for c in commits)}{dirty}", where,
             f"- wall time per run: median {np.median(walls) / 60:.1f} min (min {min(walls) / 60:.1f}, max "
             f"{max(walls) / 60:.1f}), shared machine; an attempt whose partial run was deleted (restarted "
-            "from scratch) is not counted",
-            f"- each run: `python <script> --env-id <env> --seed <K> --total-timesteps {grid.total_timesteps} "
+            "from scratch) is not counted", *variants_lines(grid)]
+
+
+def variants_lines(grid):
+    """What every run of the grid runs: the command's shape and each variant's script and flags."""
+    return [f"- each run: `python <script> --env-id <env> --seed <K> --total-timesteps {grid.total_timesteps} "
             "--threads 1 <variant flags>" + "".join(" " + f for f in grid.common_flags) + "` in its job "
             "folder (exact commands in each `result.json`)", "",
             "| variant | script and flags |", "|---|---|",
@@ -537,6 +551,7 @@ def orderings_lines(env, labels, runs, finals, lates, late_counts, budget):
              + (f"less noisy: each run's mean over its evaluations from 80% of the budget on, "
                 f"{np.median(late_counts):.0f} per run (median), instead of its last one"
                 if late_counts and np.median(late_counts) > 1 else
+                "no finished run has an evaluation there yet" if not late_counts else
                 "here one evaluation per run, so mostly the final return again") + "):", ""]
     verdicts = []
     has_runs = {lab: bool(runs.get((env, lab))) for lab in labels}
@@ -560,6 +575,8 @@ def returns_figure(path, env, g, labels, runs):
     """The learning curves: left, mean and 95% t band over the seeds; right, every run. Returns the page's lines."""
     import matplotlib.pyplot as plt
 
+    if not any(runs.get((env, lab)) for lab in labels):
+        return []
     if not any(r[2].get("eval/episodic_return") for lab in labels for r in runs.get((env, lab), [])):
         return ["No learning curves: no finished run has an evaluation (`--eval-every` is larger than the runs, "
                 "or 0).", ""]
@@ -622,12 +639,12 @@ def bellman_figure(path, env, g, labels, runs):
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
-    shown = [lab for lab in labels if runs.get((env, lab))]
+    shown = [lab for lab in labels if any(r[2].get("losses/bellman_error") for r in runs.get((env, lab), []))]
     missing = [lab for lab in labels if lab not in shown]
     return [f"![Bellman error]({path.name})", "",
             f"`{path.name}`: `losses/bellman_error` of every run of {', '.join(shown)}, as logged "
-            "(every `--log-every` steps)" + (f"; no finished run yet: {', '.join(missing)}"
-                                             if missing else "") + ".", ""]
+            "(every `--log-every` steps)" + (f"; none from {', '.join(missing)} (no finished run yet, or its "
+                                             "script logs no Bellman error)" if missing else "") + ".", ""]
 
 
 def random_return_line(env, episodes=20, seed=0):
@@ -804,7 +821,8 @@ def grid_lines(args, out, g, dirs):
                if partial else f"All {total} runs finished."), ""]
     rerun = f"python benchmarks/sweep.py {GRID_FLAGS.get(g, '--grid ' + g)} --workers 2{dirs}"
     if not done:
-        return lines + [f"Nothing finished yet. Run: `{rerun}`", ""] + progress_lines(grid, jobs)
+        return (lines + variants_lines(grid) + [f"Nothing finished yet. Run: `{rerun}`", ""]
+                + progress_lines(grid, jobs))
     lines += grid_runs_lines(grid, runs)
     for env in grid.envs:
         lines += env_lines(out, g, grid, env, jobs, runs)
