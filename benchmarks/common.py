@@ -21,13 +21,14 @@ def shown_dir(path):
     return "the repository root" if Path(path).resolve() == ROOT else f"`{path}`"
 
 
-def shown_path(path):
-    """A file as a record names it: from the repository root when it is inside it, else its name (a scratch copy's
-    folder is this machine's, not the result's)."""
+def shown_path(path, outside="name"):
+    """A file or folder as a record names it: from the repository root when it is inside it; else its name (a
+    scratch copy's folder is this machine's, not the result's), or with outside="path" the path as given (a folder
+    the user chose)."""
     try:
         return str(Path(path).resolve().relative_to(ROOT))
     except ValueError:
-        return Path(path).name
+        return Path(path).name if outside == "name" else str(path)
 
 
 def fail(message, code=2):

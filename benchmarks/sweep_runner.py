@@ -17,7 +17,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from common import fail, provenance
+from common import fail, provenance, shown_path
 from sweep_grids import GRID_FLAGS
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,18 +39,10 @@ def job_done(job):
     return (Path(job["folder"]) / "result.json").exists()
 
 
-def shown_path(path):
-    """A path as the records keep it: relative to the repository root when it is inside it (no machine's folders)."""
-    try:
-        return str(Path(path).resolve().relative_to(ROOT))
-    except ValueError:
-        return str(path)
-
-
 def shown_cmd(cmd):
     """[interpreter, script, flags...] as the records keep it: `python <script from the repository root> flags...`;
     the interpreter's version is in the record's "python"."""
-    return ["python", shown_path(cmd[1]), *cmd[2:]]
+    return ["python", shown_path(cmd[1], outside="path"), *cmd[2:]]
 
 
 def stale_job(job):
@@ -195,8 +187,8 @@ class Attempt:
         written = last_write(self.folder)  # before prepare(), which may delete a half run
         self.cmd, self.resumed = prepare(self.job)
         self.attempts = load_attempts(self.folder, written)
-        self.record = {"cmd": shown_cmd(self.cmd), "cwd": shown_path(self.folder), "resumed": self.resumed,
-                       "start": time.strftime(TIME_FORMAT, time.gmtime()),
+        self.record = {"cmd": shown_cmd(self.cmd), "cwd": shown_path(self.folder, outside="path"),
+                       "resumed": self.resumed, "start": time.strftime(TIME_FORMAT, time.gmtime()),
                        **script_identity(self.job["script"]), **provenance()}
         self.attempts.append(self.record)
         write_json(self.folder / "attempts.json", self.attempts)
