@@ -131,16 +131,23 @@ def prepare(job):
     return [sys.executable, script, *job["argv"]], False
 
 
-def load_attempts(folder, last_write=None):
+def load_attempts(folder, last_write=None, close=False):
     """The job's attempts so far. One that never got an exit code (its runner was killed) is closed here: its end
-    is the folder's last write before this attempt (`end_estimated`), so its wall time still counts."""
+    is the folder's last write before this attempt (`end_estimated`), so its wall time still counts. With `close`
+    and no last write (the folder kept its journal and nothing else: no log, events file or checkpoint, as in a
+    checkout that carried over only the files git does not ignore), it is closed as `lost`: none of its steps is in
+    the run, which starts again from scratch."""
     p = Path(folder) / "attempts.json"
     attempts = json.loads(p.read_text()) if p.exists() else []
     for a in attempts:
-        if "rc" not in a and last_write is not None:
+        if "rc" in a:
+            continue
+        if last_write is not None:
             start = calendar.timegm(time.strptime(a["start"], TIME_FORMAT))
             a.update(rc=None, end=time.strftime(TIME_FORMAT, time.gmtime(last_write)),
                      wall_s=round(max(0.0, last_write - start), 1), end_estimated=True)
+        elif close:
+            a.update(rc=None, end=None, wall_s=0.0, lost=True)
     return attempts
 
 
@@ -186,7 +193,7 @@ class Attempt:
             return False
         written = last_write(self.folder)  # before prepare(), which may delete a half run
         self.cmd, self.resumed = prepare(self.job)
-        self.attempts = load_attempts(self.folder, written)
+        self.attempts = load_attempts(self.folder, written, close=True)
         self.record = {"cmd": shown_cmd(self.cmd), "cwd": shown_path(self.folder, outside="path"),
                        "resumed": self.resumed, "start": time.strftime(TIME_FORMAT, time.gmtime()),
                        **script_identity(self.job["script"]), **provenance()}
@@ -224,7 +231,7 @@ class Attempt:
                       "seed": self.job["seed"], "script": self.job["script"], "argv": self.job["argv"],
                       "command": " ".join(shown_cmd(self.cmd)), "commands": [a["cmd"] for a in self.attempts],
                       "rc": rc, "diverged": rc == DIVERGED, "resumed": any(a["resumed"] for a in self.attempts),
-                      "start": self.attempts[0]["start"], "end": self.record["end"],
+                      "start": made_attempts(self.attempts)[0]["start"], "end": self.record["end"],
                       "wall_s": run_wall_s(self.attempts),
                       "wall_s_last_attempt": round(wall, 1), "commit": self.record["commit"],
                       "script_blob": self.record["script_blob"], "machine": self.record["machine"],

@@ -699,6 +699,16 @@ def test_an_attempt_whose_runner_was_killed_is_closed_with_its_last_write(tmp_pa
     assert attempts[0]["wall_s"] == 600.0 and attempts[0]["end"] == "2026-12-15 01:10:00 UTC"
     assert sweep_runner.run_wall_s(attempts + [{"resumed": True, "wall_s": 100.0}]) == 700.0
     assert "rc" not in sweep_runner.load_attempts(folder)[0]  # without a last write (reading only): left as it is
+    # a folder that kept only its journal (a new checkout: its logs and checkpoint were git-ignored): the attempt is
+    # closed as lost, with no wall time, and a result's start is that of the attempt its steps come from
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "attempts.json").write_text(json.dumps([{"start": "2026-12-15 01:00:00 UTC", "resumed": False}]))
+    assert sweep_runner.last_write(bare) is None
+    lost = sweep_runner.load_attempts(bare, None, close=True)
+    assert lost[0]["lost"] is True and lost[0]["end"] is None and lost[0]["wall_s"] == 0.0
+    redo = [{"start": "2026-12-20 10:00:00 UTC", "resumed": False, "wall_s": 50.0}]
+    assert sweep_runner.made_attempts(lost + redo) == redo and sweep_runner.run_wall_s(lost + redo) == 50.0
 
 
 @pytest.mark.slow
