@@ -84,18 +84,21 @@ GRIDS = {
     # Table 2's budget on the environment of its largest gap; seeds 1-5 of both come before 6-8 (seed-major order)
     "walker-500k": Grid(("SAC", "DouBel"), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,
                         common_flags=("--checkpoint-every", "10000"),
-                        note="Seed 1 of both started on the scripts of b0abd36 (its tree dirty only in README.md); "
-                             "runs resumed under a newer script version (✱ in the last table) cross versions that "
-                             "`python benchmarks/bitwise_check.py --base b0abd36` found to compute the same, bit for "
-                             "bit (checkpoints, models, every logged scalar but SPS): "
-                             "[bitwise_check.md](bitwise_check.md)"),
+                        note="A run here must finish within the session that starts it: a session's checkout "
+                             "keeps no git-ignored file, so a checkpoint does not outlive its session (seed 1's first "
+                             "attempts, on b0abd36's scripts, were lost that way at 280K and 215K steps; the runs "
+                             "shown started again from scratch). Runs resumed under a newer script version (✱ in the "
+                             "last table) cross versions that `python benchmarks/bitwise_check.py --base b0abd36` "
+                             "found to compute the same, bit for bit (checkpoints, models, every logged scalar but "
+                             "SPS): [bitwise_check.md](bitwise_check.md)"),
     "walker-500k-h3": Grid(("DouBel (H3)", "SAC (H3)"), ("Walker2d-v4",), (1, 2, 3, 4, 5), 500_000,
                            common_flags=("--checkpoint-every", "10000")),
     # App. A.4 / Fig. 9: the target network replaced every gradient step (the DQN scripts' default) in every variant
     "dqn-a4": Grid(("DQN", "DQN + DouBel (lam 0.05)", "DQN + DouBel (lam 0.1)", "DQN + DouBel (lam 0.2)"),
                    ("MinAtar/Breakout-v1", "MinAtar/SpaceInvaders-v1", "LunarLander-v3"), (1, 2, 3), 100_000,
                    common_flags=("--checkpoint-every", "10000"),
-                   note="DQN seed 1 ran on the scripts of 6a214cf, the later runs on those of b0abd36 or newer; "
+                   note="DQN seed 1 ran on the scripts of 6a214cf, the later runs on those of b0abd36 or newer "
+                        "(a checkpoint does not outlive its session, so each run is whole within one); "
                         "`python benchmarks/bitwise_check.py --base 6a214cf` and `--base b0abd36` found every "
                         "version to compute the same, bit for bit "
                         "([bitwise_check_6a214cf.md](bitwise_check_6a214cf.md), [bitwise_check.md](bitwise_check.md)). "
