@@ -84,10 +84,12 @@ GRIDS = {
     # Table 2's budget on the environment of its largest gap; seeds 1-5 of both come before 6-8 (seed-major order)
     "walker-500k": Grid(("SAC", "DouBel"), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,
                         common_flags=("--checkpoint-every", "10000"),
-                        note="A run here must finish within the session that starts it: a session's checkout "
-                             "keeps no git-ignored file, so a checkpoint does not outlive its session (seed 1's first "
-                             "attempts, on b0abd36's scripts, were lost that way at 280K and 215K steps; the runs "
-                             "shown started again from scratch). Runs resumed under a newer script version (✱ in the "
+                        note="Seed 1 started again from scratch three times: a run's checkpoint, logs and events "
+                             "are git-ignored, and each time they were lost with the session checkout that held "
+                             "them (SAC / DouBel at 280K / 215K steps on b0abd36's scripts, then at 260K / 200K and "
+                             "365K / 290K on 5e541d9's); none of those steps is in the runs shown. Since 2026-12-21 an "
+                             "unfinished run's files are copied out of the checkout and back between sessions, so "
+                             "it resumes in the next one. Runs resumed under a newer script version (✱ in the "
                              "last table) cross versions that `python benchmarks/bitwise_check.py --base b0abd36` "
                              "found to compute the same, bit for bit (checkpoints, models, every logged scalar but "
                              "SPS): [bitwise_check.md](bitwise_check.md)"),
@@ -98,7 +100,7 @@ GRIDS = {
                    ("MinAtar/Breakout-v1", "MinAtar/SpaceInvaders-v1", "LunarLander-v3"), (1, 2, 3), 100_000,
                    common_flags=("--checkpoint-every", "10000"),
                    note="DQN seed 1 ran on the scripts of 6a214cf, the later runs on those of b0abd36 or newer "
-                        "(a checkpoint does not outlive its session, so each run is whole within one); "
+                        "(a run resumed under a newer version than it started on is marked ✱ in the last table); "
                         "`python benchmarks/bitwise_check.py --base 6a214cf` and `--base b0abd36` found every "
                         "version to compute the same, bit for bit "
                         "([bitwise_check_6a214cf.md](bitwise_check_6a214cf.md), [bitwise_check.md](bitwise_check.md)). "
