@@ -741,7 +741,7 @@ def milestone_lines(env, labels, runs, budget, claims, parts=5):
         cells = []
         for t in steps:
             vals = at[lab][t]
-            cell = f"{fmt(*mean_ci(vals))} (n={len(vals)})" if vals else "-"
+            cell = fmt_n(vals, none="-")
             if len(vals) >= 5:
                 m, lo, hi = iqm_ci(vals)
                 cell += f"; IQM {num(m)} [{num(lo)}, {num(hi)}]"

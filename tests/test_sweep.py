@@ -475,6 +475,16 @@ def test_the_500k_page_states_the_headline_in_one_sentence_with_its_ci(tmp_path,
             in text)
 
 
+def test_each_fifth_of_the_budget_says_how_many_runs_once():
+    """The milestone table: one run is its value with (n=1), two are mean ± t CI with (n=2), none is a dash."""
+    evals = {"eval/episodic_return": [(100, 10.0), (200, 20.0)]}
+    runs = {("E", "A"): [(None, None, evals)], ("E", "B"): [(None, None, evals), (None, None, evals)]}
+    lines = sweep_report.milestone_lines("E", ["A", "B", "C"], runs, 200, [], parts=2)
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")[1:]]
+            for line in lines if line.startswith("| ") and not line.startswith("| variant")}
+    assert rows == {"A": ["10 (n=1)", "20 (n=1)"], "B": ["10 ± 0 (n=2)", "20 ± 0 (n=2)"], "C": ["-", "-"]}, lines
+
+
 def report_row(text, variant):
     (row,) = [line for line in text.splitlines()  # the returns table: "| variant | n (seeds) | ..."
               if line.startswith(f"| {variant} |") and re.match(r"\| [^|]+ \| \d+ \([\d,]*\) \|", line)]
