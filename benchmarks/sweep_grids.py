@@ -100,7 +100,8 @@ GRIDS = {
                              "than the paper's SAC (every one of its 8 seeds ends above Table 2's SAC mean), so the "
                              "paper's DouBel-over-SAC gap does not appear here: DouBel > SAC is undecided at every "
                              "fifth of the budget. Why the paper's SAC was weaker is not known; sac.py is not "
-                             "significantly weaker than stable-baselines3's SAC at 100K steps ([sb3_baseline.md](sb3_baseline.md))"),
+                             "significantly weaker than stable-baselines3's SAC at 100K steps "
+                             "([sb3_baseline.md](sb3_baseline.md))"),
     "walker-500k-h3": Grid(("DouBel (H3)", "SAC (H3)"), ("Walker2d-v4",), (1, 2, 3, 4, 5), 500_000,
                            common_flags=("--checkpoint-every", "10000")),
     # App. A.4 / Fig. 9: the target network replaced every gradient step (the DQN scripts' default) in every variant
