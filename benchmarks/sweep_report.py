@@ -672,6 +672,103 @@ def random_return_line(env, episodes=20, seed=0):
             f"reset seeds {seed}-{seed + episodes - 1}; computed when the page is written).", ""]
 
 
+RUNAWAY = 2  # a run's value estimates ran away above RUNAWAY x the best return any run on the environment reached
+
+
+def value_table(env, labels, runs):
+    """DQN grids: did the value estimates run away? Each run's largest batch mean of Q(s,a) (`losses/qf_values`) and
+    its last one, against the best episode return any run on env recorded. Returns (the page's lines, {variant:
+    (the seeds that ran away, runs)})."""
+    tags = ("charts/episodic_return", "eval/episodic_return")
+    rs_all = [r for lab in labels for r in runs.get((env, lab), [])]
+    returns = [v for r in rs_all for tag in tags for _, v in r[2].get(tag, [])]
+    if not returns or not any(r[2].get("losses/qf_values") for r in rs_all):
+        return [], {}
+    best = max(returns)
+    out = [f"`losses/qf_values` (every `--log-every` steps: the mean of Q(s,a) over the training batch) against the "
+           f"best undiscounted episode return any run on {env} recorded, **{best:.3g}** (training episodes and "
+           "evaluations). App. A.4 says FQE \"did not diverge\" in these environments even at a target update "
+           "of 1. A run whose values become non-finite stops with exit code 3 (†); the looser sense is counted "
+           f"here: a run *ran away* when its batch mean of Q(s,a) climbed above {RUNAWAY}x the best return "
+           "recorded. A value is a discounted sum of rewards (gamma 0.99), so a batch mean above every return any "
+           f"policy here reached overestimates; the factor {RUNAWAY} leaves room for a policy better than any "
+           "seen. The ratios are shown, to judge by another line.", "",
+           "| variant | runs | ran away (seeds) | per seed: largest batch mean of Q(s,a) (at step"
+           + ("; x the best return" if best > 0 else "") + ") | per seed: last |", "|---|---|---|---|---|"]
+    counts = {}
+    for lab in labels:
+        per = sorted((r[0]["seed"], max(pts, key=lambda p: p[1]), pts[-1][1])
+                     for r in runs.get((env, lab), []) if (pts := r[2].get("losses/qf_values")))
+        if not per:
+            continue
+        away = [seed for seed, (_, v), _ in per if v > RUNAWAY * best]
+        counts[lab] = (away, len(per))
+        out.append(f"| {lab} | {len(per)} | {len(away)}" + (f" ({', '.join(map(str, away))})" if away else "")
+                   + " | " + ", ".join(f"{seed}: {v:.3g} ({s:,}" + (f"; {v / best:.2g}x" if best > 0 else "") + ")"
+                                       for seed, (s, v), _ in per)
+                   + " | " + ", ".join(f"{seed}: {last:.3g}" for seed, _, last in per) + " |")
+    return out + [""], counts
+
+
+def dqn_findings(grid, runs, facts):
+    """The DQN grids' plain paragraph, made from the numbers of the tables below it (so it cannot go stale): the
+    paper's orderings over all environments, the Bellman error against lam, and the value estimates that ran away."""
+    groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
+              "cannot be tested yet": []}
+    for env in grid.envs:
+        for claim, ci in facts.get(env, {}).get("verdicts", []):
+            key = list(groups)[3 if ci is None else 0 if ci[1] > 0 else 1 if ci[2] < 0 else 2]
+            groups[key].append(f"{claim} on {env}")
+    n = sum(len(c) for c in groups.values())
+    if not n:
+        return []
+    out = [f"**What the runs show** (written from the tables below, so it changes as they do). Of the paper's {n} "
+           "orderings over the environments, on the final return: "
+           + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c and k != "are undecided" else "")
+                       for k, c in groups.items() if c) + "."]
+    if not groups["hold"] and not groups["do not hold (the opposite is significant)"]:
+        out.append("At these seeds nothing here confirms or contradicts \"lambda = 0.2 seems to perform best on all "
+                   "the tasks\", nor DouBel's improvements over DQN: the seeds spread too far for either.")
+    labels = list(grid.variants)
+    for env in grid.envs:
+        geo = {}
+        for lab in labels:
+            logs = [x for x in (late_bellman(r[2]) for r in runs.get((env, lab), [])) if x is not None]
+            if logs:
+                geo[lab] = 10 ** np.mean(logs)
+        if len(geo) == len(labels):
+            vals = [geo[lab] for lab in labels]
+            trend = ("it falls at every step as lam grows (DQN is lam 0)" if all(a > b for a, b in zip(vals, vals[1:]))
+                     else "it does not fall steadily as lam grows (DQN is lam 0)")
+            out.append(f"Bellman error on {env} (geometric mean of the runs' second-half medians), "
+                       + ", ".join(f"{lab} {geo[lab]:.3g}" for lab in labels) + f": {trend}.")
+    if len(out) > 2:
+        out.append("(DouBel's loss holds lam times this very residual, so part of a fall with lam is by "
+                   "construction.)")
+    counts = {}
+    for env in grid.envs:
+        for lab, (away, total) in facts.get(env, {}).get("values", {}).items():
+            a, t = counts.get(lab, (0, 0))
+            counts[lab] = (a + len(away), t + total)
+    diverged = sum(bool(r[1].get("diverged")) for rs in runs.values() for r in rs)
+    if counts:
+        away = sum(a for a, _ in counts.values())
+        out.append((f"{diverged} run(s) diverged to a non-finite value (exit code 3)." if diverged else
+                    "No run's values became non-finite (none stopped with exit code 3).")
+                   + f" The value estimates ran away (above {RUNAWAY}x the best return recorded) in {away} of "
+                   f"{sum(t for _, t in counts.values())} runs: "
+                   + ", ".join(f"{lab} {a} of {t}" for lab, (a, t) in counts.items()) + "; by environment, "
+                   + ", ".join(f"{env} {sum(len(w) for w, _ in facts[env]['values'].values())}"
+                               for env in grid.envs if facts.get(env, {}).get("values")) + ".")
+        if away and not diverged:
+            dq = [counts[lab] for lab in counts if "DouBel" in lab]
+            da, dt = sum(a for a, _ in dq), sum(t for _, t in dq)
+            out.append("So App. A.4's \"FQE did not diverge\" holds here only in the sense that no value became "
+                       "non-finite" + (f"; the DouBel term did not prevent it (DouBel runs {da} of {dt})." if da
+                                       else "."))
+    return [" ".join(out), ""]
+
+
 def losses_figure(path, env, g, labels, runs):
     """DQN grids: the median over seeds of losses/qf_loss, losses/doubel_loss and losses/bellman_error per variant,
     log scale (does FQE diverge at a target update of 1? App. A.4 says it did not). Returns the page's lines."""
@@ -682,7 +779,7 @@ def losses_figure(path, env, g, labels, runs):
         return []
     if not any(r[2].get(tag) for tag in tags for lab in labels for r in runs.get((env, lab), [])):
         return [nothing_logged("`losses/qf_loss`, `losses/doubel_loss` or `losses/bellman_error`"), ""]
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.0))
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4.0))
     for ax, tag in zip(axes, tags):
         for i, lab in enumerate(labels):
             curves = [dict(r[2].get(tag, [])) for r in runs.get((env, lab), [])]
@@ -692,16 +789,31 @@ def losses_figure(path, env, g, labels, runs):
                         label=f"{lab} (n={len(curves)})")
         ax.set_yscale("log")
         ax.set_xlabel("environment steps")
-        ax.set_title(f"{env}: {tag}, median over seeds")
+        ax.set_title(f"{tag}, median over seeds", fontsize=10)
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
+    ax = axes[3]
+    for i, lab in enumerate(labels):
+        for k, r in enumerate(runs.get((env, lab), [])):
+            pts = r[2].get("losses/qf_values", [])
+            if pts:
+                ax.plot(*zip(*pts), color=f"C{i}", lw=0.8, alpha=0.8, label=lab if k == 0 else None)
+    ax.set_yscale("symlog", linthresh=10)
+    ax.set_xlabel("environment steps")
+    ax.set_title("losses/qf_values, every run", fontsize=10)
+    fig.suptitle(env)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return [f"![losses]({path.name})", "",
             f"`{path.name}`: the FQE loss, the DouBel term (`lam R^2`; DQN has none) and the squared Bellman "
-            "error of the current network, each the median over the seeds at every logged step, log scale.", ""]
+            "error of the current network, each the median over the seeds at every logged step, log scale; right, "
+            "every run's batch mean of Q(s,a) (symmetric log scale, linear within ±10), where a run whose values "
+            "ran away shows.", ""]
 
 
 MILESTONE_GRIDS = ("walker-500k", "walker-500k-h3")  # when does an ordering appear, if it does?
@@ -755,9 +867,9 @@ def milestone_lines(env, labels, runs, budget, claims, parts=5):
     return lines + [""]
 
 
-def env_lines(out, g, grid, env, jobs, runs):
+def env_lines(out, g, grid, env, jobs, runs, facts=None):
     """One environment of a grid: the summary, the final-return table, the orderings, the Bellman table, the
-    figures (written beside the page, out)."""
+    figures (written beside the page, out); facts (a dict) gets the environment's verdicts and value counts."""
     labels = [lab for lab in dict.fromkeys(j["variant"] for j in jobs if j["env"] == env)]
     paper = any(table2_cell(env, lab) != "-" for lab in labels)  # the DQN grids have no Table 2 column
     table = ["`eval/episodic_return` at the last evaluation of each run (the mean over the script's "
@@ -793,6 +905,10 @@ def env_lines(out, g, grid, env, jobs, runs):
         table += milestone_lines(env, labels, runs, grid.total_timesteps, claims_for(env, labels))
     dqn = all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
     table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps, dqn)
+    values, counts = value_table(env, labels, runs) if dqn else ([], {})
+    table += values
+    if facts is not None:
+        facts[env] = {"verdicts": verdicts, "values": counts}
     figure = f"{out.stem}_{g}_{slug(env)}"
     return ([f"### {env}: final deterministic evaluation return", "",
              *summary_lines(env, labels, finals, verdicts, grid.total_timesteps),
@@ -824,8 +940,12 @@ def grid_lines(args, out, g, dirs):
         return (lines + variants_lines(grid) + [f"Nothing finished yet. Run: `{rerun}`", ""]
                 + progress_lines(grid, jobs))
     lines += grid_runs_lines(grid, runs)
+    facts, per_env = {}, []
     for env in grid.envs:
-        lines += env_lines(out, g, grid, env, jobs, runs)
+        per_env += env_lines(out, g, grid, env, jobs, runs, facts)
+    if all(VARIANTS[v][0].startswith("dqn") for v in grid.variants):
+        lines += dqn_findings(grid, runs, facts)
+    lines += per_env
     lines += provenance_lines(runs)
     todo = [j for j in jobs if not job_done(j)]
     lines += progress_lines(grid, todo)

@@ -603,6 +603,40 @@ def test_a_claimed_ordering_says_where_the_papers_own_difference_is_not_signific
     assert not any("significant" in ev for ev in hopper.values())
 
 
+def dqn_run(seed, q_values, returns, bellman, diverged=False):
+    """An in-memory finished run as the report reads it: (job, result.json, scalars)."""
+    steps = range(1000, 1000 * (len(q_values) + 1), 1000)
+    scalars = {"losses/qf_values": list(zip(steps, q_values)), "losses/bellman_error": list(zip(steps, bellman)),
+               "charts/episodic_return": list(zip(steps, returns))}
+    return {"seed": seed}, {"diverged": diverged}, scalars
+
+
+def test_the_dqn_page_counts_the_runs_whose_values_ran_away_and_says_so_in_its_paragraph():
+    """A run ran away when its batch mean of Q(s,a) climbed above RUNAWAY x the best return any run on the
+    environment recorded (here 10): 25 (2.5x) is counted, 15 (1.5x) is not, nor a transient below the line."""
+    assert sweep_report.RUNAWAY == 2
+    runs = {("E", "DQN"): [dqn_run(1, [5.0, 25.0, 8.0], [3.0, 10.0, 4.0], [1.0, 1.0, 1.0]),
+                           dqn_run(2, [5.0, 15.0, 8.0], [2.0, 6.0, 7.0], [1.0, 1.0, 1.0])],
+            ("E", "DQN + DouBel"): [dqn_run(1, [5.0, 6.0, 7.0], [1.0, 2.0, 3.0], [0.1, 0.1, 0.1]),
+                                    dqn_run(2, [5.0, 6.0, 19.0], [1.0, 2.0, 3.0], [0.1, 0.1, 0.1])]}
+    lines, counts = sweep_report.value_table("E", ["DQN", "DQN + DouBel"], runs)
+    assert counts == {"DQN": ([1], 2), "DQN + DouBel": ([], 2)}
+    rows = [line for line in lines if line.startswith("| DQN")]
+    assert rows[0] == "| DQN | 2 | 1 (1) | 1: 25 (2,000; 2.5x), 2: 15 (2,000; 1.5x) | 1: 8, 2: 8 |", rows
+    assert "best undiscounted episode return any run on E recorded, **10**" in lines[0]
+    grid = SimpleNamespace(envs=("E",), variants=("DQN", "DQN + DouBel"))
+    facts = {"E": {"verdicts": [("DQN + DouBel > DQN", (1.0, -2.0, 4.0))], "values": counts}}
+    (text, _) = sweep_report.dqn_findings(grid, runs, facts)
+    assert "on the final return: 1 are undecided." in text
+    assert "DQN 1, DQN + DouBel 0.1: it falls at every step as lam grows" in text
+    assert "No run's values became non-finite" in text
+    assert "ran away (above 2x the best return recorded) in 1 of 4 runs: DQN 1 of 2, DQN + DouBel 0 of 2" in text
+    assert "holds here only in the sense that no value became non-finite." in text  # no DouBel run ran away
+    runs["E", "DQN"][1] = dqn_run(2, [5.0, 15.0, 8.0], [2.0, 6.0, 7.0], [1.0, 1.0, 1.0], diverged=True)
+    (text, _) = sweep_report.dqn_findings(grid, runs, facts)
+    assert "1 run(s) diverged to a non-finite value (exit code 3)." in text and "holds here only" not in text
+
+
 FAKE_SCRIPT = """
 import os, signal, sys, time
 if "--help" in sys.argv:
