@@ -115,7 +115,11 @@ GRIDS = {
                         "([bitwise_check_6a214cf.md](bitwise_check_6a214cf.md), [bitwise_check.md](bitwise_check.md)). "
                         "App. A.4 names LunarLander-v2, which Gymnasium 1.x no longer has; LunarLander-v3 is the same "
                         "task with v2's bug fixes. The paper does not say which MinAtar games Fig. 9 shows, nor their "
-                        "budget"),
+                        "budget. With the target replaced at every gradient step, the target network is the online "
+                        "one whenever a loss is computed, so the FQE residual and DouBel's R are the same number "
+                        "(`losses/doubel_loss` is lam x `losses/qf_loss` at every logged step of every run, to float32 "
+                        "rounding): here DouBel changes only the gradient, adding R^2's path through phi(s') and "
+                        "phi(s) to the hidden layers"),
     # tests: two DQN variants on CartPole, a few hundred steps
     "tiny": Grid(("DQN", "DQN + DouBel"), ("CartPole-v1",), (1, 2), 300,
                  common_flags=("--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "1",
