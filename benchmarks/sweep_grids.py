@@ -118,8 +118,9 @@ GRIDS = {
                         "budget. With the target replaced at every gradient step, the target network is the online "
                         "one whenever a loss is computed, so the FQE residual and DouBel's R are the same number "
                         "(`losses/doubel_loss` is lam x `losses/qf_loss` at every logged step of every run, to float32 "
-                        "rounding): here DouBel changes only the gradient, adding R^2's path through phi(s') and "
-                        "phi(s) to the hidden layers"),
+                        "rounding): here DouBel changes only the hidden layers' gradient, which gains lam times R^2's "
+                        "path through phi(s') (the residual-gradient term) and has its path through phi(s) scaled by "
+                        "1 + lam; the head's gradient is FQE's"),
     # tests: two DQN variants on CartPole, a few hundred steps
     "tiny": Grid(("DQN", "DQN + DouBel"), ("CartPole-v1",), (1, 2), 300,
                  common_flags=("--learning-starts", "100", "--eval-every", "150", "--eval-episodes", "1",
