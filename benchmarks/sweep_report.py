@@ -333,13 +333,18 @@ def provenance_lines(runs):
     return out
 
 
-def summary_lines(env, labels, finals, verdicts, budget):
-    """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
+def verdict_groups(verdicts):
+    """{verdict wording: [claims]} of [(claim, CI of the difference or None)], in the order the page states them."""
     groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
               "cannot be tested yet (fewer than 2 runs on a side)": []}
     for claim, ci in verdicts:
-        key = list(groups)[3 if ci is None else 0 if ci[1] > 0 else 1 if ci[2] < 0 else 2]
-        groups[key].append(claim)
+        groups[list(groups)[3 if ci is None else 0 if ci[1] > 0 else 1 if ci[2] < 0 else 2]].append(claim)
+    return groups
+
+
+def summary_lines(env, labels, finals, verdicts, budget):
+    """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
+    groups = verdict_groups(verdicts)
     seeds = ", ".join(f"{lab} {len(finals[lab])}" for lab in labels)
     out = [f"**In short** ({env}; finished runs per variant: {seeds})."]
     if verdicts:
@@ -713,12 +718,8 @@ def value_table(env, labels, runs):
 def dqn_findings(grid, runs, facts):
     """The DQN grids' plain paragraph, made from the numbers of the tables below it (so it cannot go stale): the
     paper's orderings over all environments, the Bellman error against lam, and the value estimates that ran away."""
-    groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
-              "cannot be tested yet": []}
-    for env in grid.envs:
-        for claim, ci in facts.get(env, {}).get("verdicts", []):
-            key = list(groups)[3 if ci is None else 0 if ci[1] > 0 else 1 if ci[2] < 0 else 2]
-            groups[key].append(f"{claim} on {env}")
+    groups = verdict_groups([(f"{claim} on {env}", ci) for env in grid.envs
+                             for claim, ci in facts.get(env, {}).get("verdicts", [])])
     n = sum(len(c) for c in groups.values())
     if not n:
         return []
