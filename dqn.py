@@ -112,7 +112,8 @@ def check_args(args):
 
 def make_env(env_id, render=False):
     """One environment: the training one, or the evaluation one (which renders frames for --capture-video)."""
-    register_minatar()
+    if env_id.startswith("MinAtar/"):  # their package registers them; importing it takes seconds, so only for them
+        register_minatar()
     return gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id)
 
 

@@ -206,7 +206,7 @@ def check_args(args):
         fail(f"unknown variant(s) {unknown} (known: {', '.join(VARIANTS)})")
     if args.overrides or args.flags:
         check_script_flags(args)
-    bad_env = [e for e in args.envs if e not in gym_registry()]
+    bad_env = [e for e in args.envs if e not in gym_registry(any(e.startswith("MinAtar/") for e in args.envs))]
     if bad_env:
         fail(f"unknown environment(s) {bad_env} (not in Gymnasium's registry)")
     if args.total_timesteps < 0 or any(s < 0 for s in args.seeds):
@@ -291,7 +291,7 @@ def check_action_spaces(grid):
     discrete), or one line and exit 2 before any run: otherwise each run of the pair would fail at its start."""
     import gymnasium as gym
 
-    gym_registry()
+    gym_registry(any(e.startswith("MinAtar/") for e in grid.envs))
     for env_id in grid.envs:
         try:
             with warnings.catch_warnings():  # gymnasium's "v4 is out of date" is no news here
@@ -310,15 +310,18 @@ def check_action_spaces(grid):
 
 
 @functools.cache
-def gym_registry():
+def gym_registry(minatar=False):
+    """Gymnasium's registry; with minatar=True, MinAtar's games in it too (their package registers them, and importing
+    it costs seconds: only grids that name a MinAtar/ game pay that)."""
     import gymnasium as gym
 
-    try:  # MinAtar's games are registered by their own package
-        import minatar.gym
+    if minatar:
+        try:
+            import minatar.gym
 
-        minatar.gym.register_envs()
-    except ImportError:
-        pass
+            minatar.gym.register_envs()
+        except ImportError:
+            pass
     return gym.registry
 
 
