@@ -206,7 +206,8 @@ def check_args(args):
         fail(f"unknown variant(s) {unknown} (known: {', '.join(VARIANTS)})")
     if args.overrides or args.flags:
         check_script_flags(args)
-    bad_env = [e for e in args.envs if e not in gym_registry(any(e.startswith("MinAtar/") for e in args.envs))]
+    registry = gym_registry(args.envs)
+    bad_env = [e for e in args.envs if e not in registry]
     if bad_env:
         fail(f"unknown environment(s) {bad_env} (not in Gymnasium's registry)")
     if args.total_timesteps < 0 or any(s < 0 for s in args.seeds):
@@ -291,7 +292,7 @@ def check_action_spaces(grid):
     discrete), or one line and exit 2 before any run: otherwise each run of the pair would fail at its start."""
     import gymnasium as gym
 
-    gym_registry(any(e.startswith("MinAtar/") for e in grid.envs))
+    gym_registry(grid.envs)
     for env_id in grid.envs:
         try:
             with warnings.catch_warnings():  # gymnasium's "v4 is out of date" is no news here
@@ -309,20 +310,24 @@ def check_action_spaces(grid):
                      f"action space; {env_id} has {space}")
 
 
-@functools.cache
-def gym_registry(minatar=False):
-    """Gymnasium's registry; with minatar=True, MinAtar's games in it too (their package registers them, and importing
-    it costs seconds: only grids that name a MinAtar/ game pay that)."""
+def gym_registry(env_ids):
+    """Gymnasium's registry, with MinAtar's games in it when env_ids name one (their package registers them; importing
+    it costs seconds, so other grids skip it)."""
     import gymnasium as gym
 
-    if minatar:
-        try:
-            import minatar.gym
-
-            minatar.gym.register_envs()
-        except ImportError:
-            pass
+    if any(e.startswith("MinAtar/") for e in env_ids):
+        register_minatar()
     return gym.registry
+
+
+@functools.cache
+def register_minatar():
+    try:
+        import minatar.gym
+
+        minatar.gym.register_envs()
+    except ImportError:
+        pass
 
 
 def check_grid_names(cli):
