@@ -5,7 +5,9 @@ Benchmarks are not tutorials, so unlike the training scripts they share this mod
 """
 
 import contextlib
+import functools
 import io
+import logging
 import os
 import platform
 import subprocess
@@ -35,6 +37,32 @@ def fail(message, code=2):
     """Bad input or a failed benchmark: one line on stderr, then exit (2 = bad input, before any work)."""
     print(f"{os.path.basename(sys.argv[0])}: error: {message}", file=sys.stderr)
     sys.exit(code)
+
+
+def gym_registry(env_ids):
+    """Gymnasium's registry, with MinAtar's games in it when env_ids name one (their package registers them; importing
+    it costs seconds, so other environments skip it)."""
+    import gymnasium as gym
+
+    if any(e.startswith("MinAtar/") for e in env_ids):
+        register_minatar()
+    return gym.registry
+
+
+@functools.cache
+def register_minatar():
+    """Register MinAtar/<Game>-v0 and -v1 once per process; without the package their ids stay unknown."""
+    import gymnasium as gym
+
+    logging.disable(logging.WARNING)  # minatar warns on import when seaborn, needed only to render, is missing
+    try:
+        import minatar.gym
+    except ImportError:
+        return
+    finally:
+        logging.disable(logging.NOTSET)
+    if "MinAtar/Breakout-v1" not in gym.registry:
+        minatar.gym.register_envs()
 
 
 def parse_flags(cls):

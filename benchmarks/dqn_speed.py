@@ -16,7 +16,6 @@ norm 10. The programs take turns, the order rotating every round; the figures ar
 Needs `pip install -r benchmarks/requirements-speed.txt` (stable-baselines3, a benchmark-only dependency).
 """
 
-import logging
 import math
 import os
 import statistics
@@ -28,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import CLOCKED, ROOT, fail, parse_flags, provenance, run_checked, shown_dir  # noqa: E402
+from common import CLOCKED, ROOT, fail, gym_registry, parse_flags, provenance, run_checked, shown_dir  # noqa: E402
 
 SB3 = "stable-baselines3 DQN"
 OURS = ("dqn.py", "dqn_doubel.py")
@@ -63,15 +62,6 @@ class Args:
     """internal: run stable-baselines3 once on this environment in this process and print its steps/s"""
 
 
-def register_minatar(gym):
-    logging.disable(logging.WARNING)  # minatar warns on import when seaborn, needed only to render, is missing
-    import minatar.gym
-
-    logging.disable(logging.NOTSET)
-    if "MinAtar/Breakout-v1" not in gym.registry:
-        minatar.gym.register_envs()
-
-
 def sb3_child(args):
     """One stable-baselines3 DQN run; prints 'SPS <steps/s>' for the timed window."""
     import gymnasium as gym
@@ -80,7 +70,7 @@ def sb3_child(args):
     from stable_baselines3.common.callbacks import BaseCallback
 
     torch.set_num_threads(args.threads)
-    register_minatar(gym)
+    gym_registry([args.sb3_child])
     start, end = args.warmup + args.skip, args.warmup + args.steps
     clock = {}
 
@@ -128,9 +118,9 @@ def check(args):
 
     import gymnasium as gym
 
-    register_minatar(gym)
+    registry = gym_registry(args.env_ids)
     for env_id in args.env_ids:
-        if env_id not in gym.registry:
+        if env_id not in registry:
             fail(f"unknown environment '{env_id}'")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

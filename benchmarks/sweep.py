@@ -56,7 +56,6 @@ runner (job states, attempts, the launchers, the commit) in benchmarks/sweep_run
 benchmarks/sweep_report.py.
 """
 
-import functools
 import math
 import os
 import re
@@ -73,7 +72,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import sweep_runner as runner  # noqa: E402
-from common import fail, parse_flags  # noqa: E402
+from common import fail, gym_registry, parse_flags  # noqa: E402
 from sweep_grids import (  # noqa: E402
     GRID_FLAGS,
     GRIDS,
@@ -308,26 +307,6 @@ def check_action_spaces(grid):
             if script.startswith("dqn") != discrete:
                 fail(f"{v} ({script}) needs a {'discrete' if script.startswith('dqn') else 'continuous (Box)'} "
                      f"action space; {env_id} has {space}")
-
-
-def gym_registry(env_ids):
-    """Gymnasium's registry, with MinAtar's games in it when env_ids name one (their package registers them; importing
-    it costs seconds, so other grids skip it)."""
-    import gymnasium as gym
-
-    if any(e.startswith("MinAtar/") for e in env_ids):
-        register_minatar()
-    return gym.registry
-
-
-@functools.cache
-def register_minatar():
-    try:
-        import minatar.gym
-
-        minatar.gym.register_envs()
-    except ImportError:
-        pass
 
 
 def check_grid_names(cli):

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from common import provenance, read_scalars
+from common import gym_registry, provenance, read_scalars
 from sweep_grids import (
     GRID_FLAGS,
     GRIDS,
@@ -656,11 +656,7 @@ def random_return_line(env, episodes=20, seed=0):
     """The page's reference: the mean undiscounted return of uniformly random actions (DQN grids' environments)."""
     import gymnasium as gym
 
-    if env.startswith("MinAtar/"):
-        import minatar.gym
-
-        if env not in gym.registry:
-            minatar.gym.register_envs()
+    gym_registry([env])
     e = gym.make(env)
     e.action_space.seed(seed)
     returns = []
