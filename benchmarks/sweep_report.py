@@ -864,6 +864,36 @@ def milestone_lines(env, labels, runs, budget, claims, parts=5):
     return lines + [""]
 
 
+def run_dips(scalars, budget):
+    """A run's collapses, as Fig. 5 shows them: [(step, value)] of its evaluations at steps >= budget / 2 that fall
+    below half of the best evaluation the run made before them."""
+    best, dips = -math.inf, []
+    for s, v in scalars.get("eval/episodic_return", []):
+        if s >= budget / 2 and v < 0.5 * best:
+            dips.append((s, v))
+        best = max(best, v)
+    return dips
+
+
+def dips_lines(env, labels, runs, budget):
+    """The 500K grids: how many runs of each variant collapse and recover in their second half (the paper's Fig. 5:
+    a few SAC (H3) seeds are erratic, all 20 DouBel (H3) runs stable)."""
+    lines = [f"#### {env}: collapses in the second half of a run (the paper's Fig. 5)", "",
+             f"A dip is an evaluation at a step >= {budget // 2:,} below half of the best evaluation the run made "
+             "before it (a policy that had learned, then lost it for a while); every run's curve is in the right "
+             "panel of the learning curves below.", "",
+             "| variant | runs with a dip | dips, all runs | per seed: dips, lowest (at step) |", "|---|---|---|---|"]
+    for lab in labels:
+        per = sorted((r[0]["seed"], run_dips(r[2], budget)) for r in runs.get((env, lab), []))  # (job, result, scalars)
+        if not per:
+            continue
+        cells = [f"{seed}: {len(d)}" + (", lowest {1:.0f} ({0:,})".format(*min(d, key=lambda p: p[1])) if d else "")
+                 for seed, d in per]
+        lines.append(f"| {lab} | {sum(1 for _, d in per if d)} of {len(per)} | {sum(len(d) for _, d in per)} | "
+                     + "; ".join(cells) + " |")
+    return lines + [""] if len(lines) > 6 else []
+
+
 def env_lines(out, g, grid, env, jobs, runs, facts=None):
     """One environment of a grid: the summary, the final-return table, the orderings, the Bellman table, the
     figures (written beside the page, out); facts (a dict) gets the environment's verdicts and value counts."""
@@ -900,6 +930,7 @@ def env_lines(out, g, grid, env, jobs, runs, facts=None):
     if g in MILESTONE_GRIDS:
         table = headline_lines(env, labels, finals, grid.total_timesteps) + table
         table += milestone_lines(env, labels, runs, grid.total_timesteps, claims_for(env, labels))
+        table += dips_lines(env, labels, runs, grid.total_timesteps)
     dqn = all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
     table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps, dqn)
     values, counts = value_table(env, labels, runs) if dqn else ([], {})

@@ -485,6 +485,21 @@ def test_each_fifth_of_the_budget_says_how_many_runs_once():
     assert rows == {"A": ["10 (n=1)", "20 (n=1)"], "B": ["10 ± 0 (n=2)", "20 ± 0 (n=2)"], "C": ["-", "-"]}, lines
 
 
+
+def test_a_dip_is_a_second_half_evaluation_below_half_the_best_before_it():
+    """Fig. 5's erratic seeds, counted: a low first-half value and a value low only against a later best are no dip;
+    a run without a dip says 0, and every run is listed by seed."""
+    erratic = {"eval/episodic_return": [(100, 1000.0), (150, 10.0), (200, 400.0), (300, 600.0), (350, 3000.0),
+                                        (400, 1400.0)]}
+    steady = {"eval/episodic_return": [(100, 50.0), (200, 900.0), (400, 800.0)]}
+    assert sweep_report.run_dips(erratic, 400) == [(200, 400.0), (400, 1400.0)]
+    assert sweep_report.run_dips(steady, 400) == []
+    runs = {("E", "A"): [({"seed": 2}, {}, erratic), ({"seed": 1}, {}, steady)]}
+    lines = sweep_report.dips_lines("E", ["A", "B"], runs, 400)
+    assert [line for line in lines if line.startswith("| A")] == ["| A | 1 of 2 | 2 | 1: 0; 2: 2, lowest 400 (200) |"]
+    assert not any(line.startswith("| B") for line in lines)
+    assert sweep_report.dips_lines("E", ["B"], runs, 400) == []
+
 def report_row(text, variant):
     (row,) = [line for line in text.splitlines()  # the returns table: "| variant | n (seeds) | ..."
               if line.startswith(f"| {variant} |") and re.match(r"\| [^|]+ \| \d+ \([\d,]*\) \|", line)]
