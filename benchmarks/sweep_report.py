@@ -342,6 +342,20 @@ def verdict_groups(verdicts):
     return groups
 
 
+def counted(n, wording):
+    """'1 holds', '2 hold', '1 is undecided': a verdict_groups wording after its count, its verb agreeing."""
+    singular = {"hold": "holds", "do not hold": "does not hold", "are undecided": "is undecided"}
+    for plural, one in singular.items():
+        if n == 1 and wording.startswith(plural):
+            return f"{n} {one}{wording[len(plural):]}"
+    return f"{n} {wording}"
+
+
+def orderings(n):
+    """'1 ordering', '3 orderings'."""
+    return f"{n} ordering" + ("" if n == 1 else "s")
+
+
 def summary_lines(env, labels, finals, verdicts, budget):
     """What the runs show, in two sentences made from the numbers below them (so it cannot go stale)."""
     groups = verdict_groups(verdicts)
@@ -349,9 +363,9 @@ def summary_lines(env, labels, finals, verdicts, budget):
     out = [f"**In short** ({env}; finished runs per variant: {seeds})."]
     if verdicts:
         bellman = any("Bellman" in claim for claim, _ in verdicts)
-        out[0] += (f" Of the {len(verdicts)} orderings tested below, on the final return"
+        out[0] += (f" Of the {orderings(len(verdicts))} tested below, on the final return"
                    + (" (Table 2's statistic) and the Bellman error" if bellman else "") + ": "
-                   + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()
+                   + "; ".join(counted(len(c), k) + (f" ({', '.join(c)})" if c else "") for k, c in groups.items()
                                if c or k != list(groups)[3]) + ".")
     paper_mean = {lab: float(table2_cell(env, lab).split()[0]) for lab in labels if table2_cell(env, lab) != "-"}
     pct = [f"{lab} {100 * np.mean(finals[lab]) / paper_mean[lab]:.0f}%" for lab in labels
@@ -719,9 +733,9 @@ def dqn_findings(grid, runs, facts):
     n = sum(len(c) for c in groups.values())
     if not n:
         return []
-    out = [f"**What the runs show** (written from the tables below, so it changes as they do). Of the paper's {n} "
-           "orderings over the environments, on the final return: "
-           + "; ".join(f"{len(c)} {k}" + (f" ({', '.join(c)})" if c and k != "are undecided" else "")
+    out = [f"**What the runs show** (written from the tables below, so it changes as they do). Of the paper's "
+           f"{orderings(n)} over the environments, on the final return: "
+           + "; ".join(counted(len(c), k) + (f" ({', '.join(c)})" if c and k != "are undecided" else "")
                        for k, c in groups.items() if c) + "."]
     if not groups["hold"] and not groups["do not hold (the opposite is significant)"]:
         out.append("At these seeds nothing here confirms or contradicts \"lambda = 0.2 seems to perform best on all "

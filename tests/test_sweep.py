@@ -506,6 +506,16 @@ def report_row(text, variant):
     return [c.strip() for c in row.strip("|").split("|")]
 
 
+def test_the_verdict_counts_agree_with_their_verbs():
+    """'1 holds' but '0 hold' and '2 hold': the summary's counts read as English at any count."""
+    assert [sweep_report.counted(n, "hold") for n in (0, 1, 2)] == ["0 hold", "1 holds", "2 hold"]
+    wording = "do not hold (the opposite is significant)"
+    assert sweep_report.counted(1, wording) == "1 does not hold (the opposite is significant)"
+    assert sweep_report.counted(1, "are undecided") == "1 is undecided"
+    assert sweep_report.counted(3, "are undecided") == "3 are undecided"
+    assert [sweep_report.orderings(n) for n in (1, 6)] == ["1 ordering", "6 orderings"]
+
+
 def test_report_numbers_match_an_independent_computation(tmp_path):
     raw = tmp_path / "raw"
     finals = {"SAC": [2000.0, 2500.0, 1500.0], "SAC (T10)": [300.0, 200.0, 350.0], "DouBel": [2100.0, 2600.0, 1700.0]}
@@ -578,7 +588,7 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert ("**In short** (Walker2d-v4; finished runs per variant: SAC 3, SAC (T10) 3, DouBel 3, DouBel (NB) 0, SAC + "
             "BC (T10) 0). Of the 6 orderings tested below, on the final return (Table 2's statistic)"
             " and the Bellman error: 3 hold (DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > "
-            "DouBel's); 0 do not hold (the opposite is significant); 1 are undecided (DouBel > SAC); 2 cannot be "
+            "DouBel's); 0 do not hold (the opposite is significant); 1 is undecided (DouBel > SAC); 2 cannot be "
             "tested yet (fewer than 2 runs on a side) (DouBel (NB) > SAC, DouBel > SAC + BC (T10)). Mean final return "
             f"as a share of the paper's Table 2 mean at 500K steps: SAC {100 * 2000 / 2608:.0f}%, SAC (T10) "
             f"{100 * 850 / 3 / 381:.0f}%, DouBel {100 * 6400 / 3 / 3684:.0f}% (at 100,000 steps, 20% of") in text
@@ -642,7 +652,7 @@ def test_the_dqn_page_counts_the_runs_whose_values_ran_away_and_says_so_in_its_p
     grid = SimpleNamespace(envs=("E",), variants=("DQN", "DQN + DouBel"))
     facts = {"E": {"verdicts": [("DQN + DouBel > DQN", (1.0, -2.0, 4.0))], "values": counts}}
     (text, _) = sweep_report.dqn_findings(grid, runs, facts)
-    assert "on the final return: 1 are undecided." in text
+    assert "Of the paper's 1 ordering over the environments, on the final return: 1 is undecided." in text
     assert "DQN 1, DQN + DouBel 0.1: it falls at every step as lam grows" in text
     assert "No run's values became non-finite" in text
     assert "ran away (above 2x the best return recorded) in 1 of 4 runs: DQN 1 of 2, DQN + DouBel 0 of 2" in text
