@@ -478,8 +478,12 @@ def grid_runs_lines(grid, runs):
     per_variant = {}
     for (_, v), rs in runs.items():
         per_variant.setdefault(v, set()).update(r[1]["machine"] for r in rs)
+    ids = {m: f"({i})" for i, m in enumerate(machines, 1)}  # each machine named once, then by its number
     where = (f"- machine(s): {'; '.join(machines)}; one torch thread per run" if len(machines) <= 1 else
-             "- machines, per variant: " + "; ".join(f"{v}: {', '.join(sorted(m))}" for v, m in per_variant.items())
+             "- machines: " + "; ".join(f"{i} {m}" for m, i in ids.items())
+             + ("; every variant ran on each" if all(m == set(machines) for m in per_variant.values()) else
+                "; by variant: " + ", ".join(f"{v} on {' and '.join(ids[x] for x in sorted(m))}"
+                                             for v, m in per_variant.items()))
              + "; one torch thread per run (the wall times below are not a speed comparison between variants)")
     walls = [run_wall_s(r[1]["attempts"]) if "attempts" in r[1] else r[1]["wall_s"] for rs in runs.values()
              for r in rs]

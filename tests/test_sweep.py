@@ -516,6 +516,22 @@ def test_the_verdict_counts_agree_with_their_verbs():
     assert [sweep_report.orderings(n) for n in (1, 6)] == ["1 ordering", "6 orderings"]
 
 
+def test_each_machine_is_named_once_and_the_variants_point_at_it():
+    """Machine strings hold commas, so a page names each machine once, numbered, and says which ran each variant."""
+    a, b = "2 CPU cores (`nproc`), AMD EPYC, Linux x1", "2 CPU cores (`nproc`), AMD EPYC, Linux x2"
+    grid = SimpleNamespace(total_timesteps=1000, common_flags=(), variants=("SAC", "DouBel"))
+
+    def runs(sac, doubel):
+        made = {"SAC": sac, "DouBel": doubel}
+        return {("E", v): [({"seed": k}, {"commit": "abc", "machine": m, "wall_s": 60.0}, {})
+                           for k, m in enumerate(made[v], 1)] for v in made}
+    where = sweep_report.grid_runs_lines(grid, runs([a, b], [b]))[1]
+    assert where.startswith(f"- machines: (1) {a}; (2) {b}; by variant: SAC on (1) and (2), DouBel on (2); "), where
+    assert "not a speed comparison between variants" in where
+    assert f"(2) {b}; every variant ran on each; " in sweep_report.grid_runs_lines(grid, runs([a, b], [b, a]))[1]
+    assert sweep_report.grid_runs_lines(grid, runs([a], [a]))[1] == f"- machine(s): {a}; one torch thread per run"
+
+
 def test_report_numbers_match_an_independent_computation(tmp_path):
     raw = tmp_path / "raw"
     finals = {"SAC": [2000.0, 2500.0, 1500.0], "SAC (T10)": [300.0, 200.0, 350.0], "DouBel": [2100.0, 2600.0, 1700.0]}
