@@ -342,13 +342,13 @@ def verdict_groups(verdicts):
     return groups
 
 
+SINGULAR = {"hold": "holds", "do not hold (the opposite is significant)": "does not hold (the opposite is significant)",
+            "are undecided": "is undecided"}  # verdict_groups' wordings after a count of 1
+
+
 def counted(n, wording):
     """'1 holds', '2 hold', '1 is undecided': a verdict_groups wording after its count, its verb agreeing."""
-    singular = {"hold": "holds", "do not hold": "does not hold", "are undecided": "is undecided"}
-    for plural, one in singular.items():
-        if n == 1 and wording.startswith(plural):
-            return f"{n} {one}{wording[len(plural):]}"
-    return f"{n} {wording}"
+    return f"{n} {SINGULAR.get(wording, wording) if n == 1 else wording}"
 
 
 def orderings(n):
