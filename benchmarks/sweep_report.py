@@ -336,7 +336,7 @@ def provenance_lines(runs):
 def verdict_groups(verdicts):
     """{verdict wording: [claims]} of [(claim, CI of the difference or None)], in the order the page states them."""
     groups = {"hold": [], "do not hold (the opposite is significant)": [], "are undecided": [],
-              "cannot be tested yet (fewer than 2 runs on a side)": []}
+              "cannot be tested yet, with fewer than 2 runs on a side": []}
     for claim, ci in verdicts:
         groups[list(groups)[3 if ci is None else 0 if ci[1] > 0 else 1 if ci[2] < 0 else 2]].append(claim)
     return groups

@@ -605,8 +605,8 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
             "BC (T10) 0). Of the 6 orderings tested below, on the final return (Table 2's statistic)"
             " and the Bellman error: 3 hold (DouBel > SAC (T10), SAC > SAC (T10), SAC (T10)'s Bellman error > "
             "DouBel's); 0 do not hold (the opposite is significant); 1 is undecided (DouBel > SAC); 2 cannot be "
-            "tested yet (fewer than 2 runs on a side) (DouBel (NB) > SAC, DouBel > SAC + BC (T10)). Mean final return "
-            f"as a share of the paper's Table 2 mean at 500K steps: SAC {100 * 2000 / 2608:.0f}%, SAC (T10) "
+            "tested yet, with fewer than 2 runs on a side (DouBel (NB) > SAC, DouBel > SAC + BC (T10)). Mean final "
+            f"return as a share of the paper's Table 2 mean at 500K steps: SAC {100 * 2000 / 2608:.0f}%, SAC (T10) "
             f"{100 * 850 / 3 / 381:.0f}%, DouBel {100 * 6400 / 3 / 3684:.0f}% (at 100,000 steps, 20% of") in text
     # the summary sits under its environment's heading, above the table
     assert re.search(r"### Walker2d-v4: final deterministic evaluation return\n\n\*\*In short\*\* \(Walker2d-v4;", text)
@@ -615,9 +615,9 @@ def test_report_numbers_match_an_independent_computation(tmp_path):
     assert "Of the 0 orderings" not in text
     # ... but App. A.3's 0.05 > 0.1 and our reading of its two ends, on the return only, untestable with one run
     assert ("Of the 3 orderings tested below, on the final return: 0 hold; 0 do not hold (the "
-            "opposite is significant); 0 are undecided; 3 cannot be tested yet (fewer than 2 runs on a side) (DouBel "
-            "(H3) --lam 0.05 > DouBel (H3) --lam 0.1, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, DouBel (H3) "
-            "--lam 0.1 > DouBel (H3) --lam 0.5)") in text
+            "opposite is significant); 0 are undecided; 3 cannot be tested yet, with fewer than 2 runs on a side "
+            "(DouBel (H3) --lam 0.05 > DouBel (H3) --lam 0.1, DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.01, "
+            "DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5)") in text
     assert "Paper: our reading of App. A.3 / Fig. 8, which states no final-return ordering here: with lam 0.01" in text
     assert "- DouBel (H3) --lam 0.1 > DouBel (H3) --lam 0.5 (final return): undecided (fewer than 2 runs" in text
     assert ("DouBel (H3) --lam 0.1 (no finished run) vs DouBel (H3) --lam 0.01 900 (n=1). Over the last fifth of "
