@@ -893,6 +893,14 @@ def run_dips(scalars, budget):
     return dips
 
 
+def lowest_dip(dips):
+    """', lowest 812 (341,000)': the lowest of a run's [(step, return)] dips and its step; '' for a run without."""
+    if not dips:
+        return ""
+    step, value = min(dips, key=lambda p: p[1])
+    return f", lowest {value:.0f} ({step:,})"
+
+
 def dips_lines(env, labels, runs, budget):
     """The 500K grids: how many runs of each variant collapse and recover in their second half (the paper's Fig. 5:
     a few SAC (H3) seeds are erratic, all 20 DouBel (H3) runs stable)."""
@@ -905,8 +913,7 @@ def dips_lines(env, labels, runs, budget):
         per = sorted((r[0]["seed"], run_dips(r[2], budget)) for r in runs.get((env, lab), []))  # (job, result, scalars)
         if not per:
             continue
-        cells = [f"{seed}: {len(d)}" + (", lowest {1:.0f} ({0:,})".format(*min(d, key=lambda p: p[1])) if d else "")
-                 for seed, d in per]
+        cells = [f"{seed}: {len(d)}{lowest_dip(d)}" for seed, d in per]
         lines.append(f"| {lab} | {sum(1 for _, d in per if d)} of {len(per)} | {sum(len(d) for _, d in per)} | "
                      + "; ".join(cells) + " |")
     return lines + [""] if len(lines) > 6 else []
