@@ -420,11 +420,13 @@ def changed_flags(grid):
 def header_lines(args, command, rewritten, dirs):
     """The page's title and what every grid shares: how the runs were made, when and by what the page was written."""
     dqn = all(VARIANTS[v][0].startswith("dqn") for g in report_grids(args) for v in GRIDS[g].variants)
+    h3 = any("--critic-layers" in VARIANTS[v][1] for g in report_grids(args) for v in GRIDS[g].variants)
     settings = ("Table 4's settings where it gives them: a 3x256 Q-network, Adam 3e-4, 10K steps before learning, "
                 "epsilon decayed over the first 10% of the run, one gradient step per environment step, the target "
                 "replaced at every gradient step, DouBel lam 0.2; the batch of 256, the games and the budget are "
                 "ours" if dqn else
-                "the paper's Table 3 settings: 2x256 critics and actor, Adam 3e-4, batch 256, 10K random steps, one "
+                "the paper's Table 3 settings: 2x256 critics and actor" + (" (the H3 variants' critics, "
+                "`--critic-layers 3`: 3x256)" if h3 else "") + ", Adam 3e-4, batch 256, 10K random steps, one "
                 "gradient step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps")
     changed = {g: changed_flags(GRIDS[g]) for g in report_grids(args)}
     changed = {g: f for g, f in changed.items() if f}
@@ -438,6 +440,7 @@ def header_lines(args, command, rewritten, dirs):
                 + "; ".join(f"grid `{g}`: `{' '.join(f)}`" for g, f in changed.items())
                 + "**; so these are not the paper's settings.")
     commits = "--commit" in command.split()
+    grid = report_grids(args)[0] if len(report_grids(args)) == 1 else "<grid>"  # several: each one's name, below
     return [
         TITLES.get(args.grid, "# Sample efficiency of SAC with a fast target, with and without DouBel (Table 2, "
                    "Fig. 4, Fig. 6, App. A)"),
@@ -451,7 +454,7 @@ def header_lines(args, command, rewritten, dirs):
          "**The paper's numbers are at 500K environment steps and 20 seeds; ours at the budget stated per table, "
          "so they are not expected to match; the orderings are what is compared.**"),
         "",
-        (f"- runs made by `python benchmarks/sweep.py --grid <grid>{dirs}` (resumable; each run's exact command is "
+        (f"- runs made by `python benchmarks/sweep.py --grid {grid}{dirs}` (resumable; each run's exact command is "
          f"in its `result.json`); this page rewritten by `{command}`" if rewritten
          else f"- command: `{command}`"),
         f"- report written: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, on top of HEAD "
