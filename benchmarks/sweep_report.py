@@ -419,8 +419,9 @@ def changed_flags(grid):
 
 def header_lines(args, command, rewritten, dirs):
     """The page's title and what every grid shares: how the runs were made, when and by what the page was written."""
-    dqn = all(VARIANTS[v][0].startswith("dqn") for g in report_grids(args) for v in GRIDS[g].variants)
-    h3 = any("--critic-layers" in VARIANTS[v][1] for g in report_grids(args) for v in GRIDS[g].variants)
+    grids = report_grids(args)
+    dqn = all(VARIANTS[v][0].startswith("dqn") for g in grids for v in GRIDS[g].variants)
+    h3 = any("--critic-layers" in VARIANTS[v][1] for g in grids for v in GRIDS[g].variants)
     settings = ("Table 4's settings where it gives them: a 3x256 Q-network, Adam 3e-4, 10K steps before learning, "
                 "epsilon decayed over the first 10% of the run, one gradient step per environment step, the target "
                 "replaced at every gradient step, DouBel lam 0.2; the batch of 256, the games and the budget are "
@@ -428,10 +429,10 @@ def header_lines(args, command, rewritten, dirs):
                 "the paper's Table 3 settings: 2x256 critics and actor" + (" (the H3 variants' critics, "
                 "`--critic-layers 3`: 3x256)" if h3 else "") + ", Adam 3e-4, batch 256, 10K random steps, one "
                 "gradient step per environment step; DouBel lam 0.1 and a target copy every 10 gradient steps")
-    changed = {g: changed_flags(GRIDS[g]) for g in report_grids(args)}
+    changed = {g: changed_flags(GRIDS[g]) for g in grids}
     changed = {g: f for g, f in changed.items() if f}
-    at_500k = all(GRIDS[g].total_timesteps == 500_000 for g in report_grids(args))
-    seeds = max(len(GRIDS[g].seeds) for g in report_grids(args))
+    at_500k = all(GRIDS[g].total_timesteps == 500_000 for g in grids)
+    seeds = max(len(GRIDS[g].seeds) for g in grids)
     defaults = (f"Every run uses its script's defaults ({settings}) and its variant's flags (the table under each "
                 "grid's heading)" + ("." if dqn or at_500k else "; only the budget differs from the paper.")
                 if not changed else
@@ -440,7 +441,7 @@ def header_lines(args, command, rewritten, dirs):
                 + "; ".join(f"grid `{g}`: `{' '.join(f)}`" for g, f in changed.items())
                 + "**; so these are not the paper's settings.")
     commits = "--commit" in command.split()
-    grid = report_grids(args)[0] if len(report_grids(args)) == 1 else "<grid>"  # several: each one's name, below
+    grid = grids[0] if len(grids) == 1 else "<grid>"  # several: each one's name, below
     return [
         TITLES.get(args.grid, "# Sample efficiency of SAC with a fast target, with and without DouBel (Table 2, "
                    "Fig. 4, Fig. 6, App. A)"),
