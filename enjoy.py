@@ -8,11 +8,10 @@ from the flags the file stores ("args"), so only the file is needed. One line of
     python enjoy.py runs/<run>/checkpoint.pt --capture-video    # MP4s in runs/<run>/videos/enjoy/
 """
 
-import contextlib
-import io
 import logging
 import os
 import random
+import signal
 import sys
 import warnings
 from dataclasses import dataclass
@@ -23,6 +22,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 import tyro
+
+from runkit import fail, parse_flags
 
 SAC_SCRIPTS = ("sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py")  # the actor is "actor"
 DQN_SCRIPTS = ("dqn.py", "dqn_doubel.py")  # the Q-network is "q_network"
@@ -45,33 +46,6 @@ class Args:
     """folder of the MP4s; None: videos/enjoy/ next to the model file"""
     threads: int = 1
     """torch CPU threads (0: torch's default, all cores); 1 keeps a run fast when other jobs share the cores"""
-
-
-def fail(message):
-    """Bad input: one line on stderr and exit code 2, before any work is done."""
-    print(f"{os.path.basename(__file__)}: error: {message}", file=sys.stderr)
-    sys.exit(2)
-
-
-def parse_flags(cls, **kwargs):
-    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box)."""
-    if any(a in ("-h", "--help") for a in sys.argv[1:]):
-        return tyro.cli(cls, **kwargs)
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(captured):
-            flags = tyro.cli(cls, **kwargs)
-    except SystemExit as e:
-        if not e.code:
-            raise
-        rows = [line.strip(" │╭╮╰╯─|+") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
-        rule = [not row.strip("-") for row in rows]  # empty, or the box's ASCII rule
-        text = [i for i, r in enumerate(rule) if not r]  # title, message lines (wrapped), helptext lines
-        start = text[1] if len(text) > 1 else len(rows)
-        end = next((i for i in range(start, len(rows)) if rule[i]), len(rows))  # the message ends at a rule
-        fail(f"{' '.join(rows[start:end]) or 'cannot parse the command line'} (see --help)")
-    sys.stderr.write(captured.getvalue())
-    return flags
 
 
 def first_line(error):
@@ -209,6 +183,11 @@ def make_policy(data, key, env, env_id):
         net = QNetwork(int(np.prod(obs_space.shape)), int(act_space.n))
     shapes = {name: tuple(t.shape) for name, t in state.items()}
     expected = {name: tuple(t.shape) for name, t in net.state_dict().items()}
+    if set(shapes) != set(expected):  # a tensor missing or foreign: the file is not what the script wrote
+        missing, extra = sorted(set(expected) - set(shapes)), sorted(set(shapes) - set(expected))
+        fail(f"the {key} in the file is not {script}'s network: "
+             + "; ".join(part for part in (f"missing {', '.join(missing)}" if missing else "",
+                                           f"unknown {', '.join(extra)}" if extra else "") if part))
     if shapes != expected:
         fail(f"the {key} in the file does not fit {env_id}'s spaces ({obs_space}, {act_space}); "
              f"give the environment it was trained on")
@@ -281,6 +260,7 @@ def video_env(env, args, env_id):
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGINT, lambda *_: fail("interrupted (Ctrl-C): no result", code=130))  # one line, no traceback
     args = parse_flags(Args)
     if not 0 < args.episodes <= 10**6:
         fail(f"--episodes must be in [1, 10**6], got {args.episodes}")
@@ -319,8 +299,7 @@ if __name__ == "__main__":
     finally:
         env.close()  # RecordVideo writes the last episode's MP4 on close
     if not np.all(np.isfinite(returns)):
-        print(f"{os.path.basename(__file__)}: error: non-finite returns {returns}", file=sys.stderr)
-        sys.exit(1)
+        fail(f"non-finite returns {returns}", code=1)
 
     print(f"{env_id} ({data['script']}, {args.path}): {args.episodes} episodes, seed {args.seed}: "
           f"mean return {np.mean(returns):.4f}, std {np.std(returns):.4f}; "

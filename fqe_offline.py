@@ -7,9 +7,7 @@ A 3x256 ReLU critic `Q(s,a) = phi_theta(s,a) . w + b` learns Q^pi of the determi
 Usage: python fqe_offline.py --dataset datasets/tiny_chain.npz --algo doubel --target-every 1 --lam 1.0
 """
 
-import contextlib
 import copy
-import io
 import json
 import math
 import os
@@ -17,6 +15,7 @@ import random
 import signal
 import sys
 import tempfile
+import threading
 import time
 import zipfile
 from dataclasses import dataclass
@@ -27,8 +26,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import tyro
 from torch.utils.tensorboard import SummaryWriter
+
+from runkit import fail, parse_flags, quiet_write_errors
 
 
 @dataclass
@@ -76,33 +76,6 @@ REQUIRED_KEYS = {
     "terminals": (1, None),
     "q_true": (1, None),
 }
-
-
-def fail(msg):
-    """The one-line bad-input exit of every script: `<script>: error: <what>` on stderr, exit code 2."""
-    print(f"fqe_offline.py: error: {msg}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def parse_flags(cls, **kwargs):
-    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box)."""
-    if any(a in ("-h", "--help") for a in sys.argv[1:]):
-        return tyro.cli(cls, **kwargs)
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(captured):
-            flags = tyro.cli(cls, **kwargs)
-    except SystemExit as e:
-        if not e.code:
-            raise
-        rows = [line.strip(" │╭╮╰╯─|+") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
-        rule = [not row.strip("-") for row in rows]  # empty, or the box's ASCII rule
-        text = [i for i, r in enumerate(rule) if not r]  # title, message lines (wrapped), helptext lines
-        start = text[1] if len(text) > 1 else len(rows)
-        end = next((i for i in range(start, len(rows)) if rule[i]), len(rows))  # the message ends at a rule
-        fail(f"{' '.join(rows[start:end]) or 'cannot parse the command line'} (see --help)")
-    sys.stderr.write(captured.getvalue())
-    return flags
 
 
 def check_args(args):
@@ -403,6 +376,7 @@ if __name__ == "__main__":
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, _: sys.exit(128 + signum))
     writer = SummaryWriter(run_dir, flush_secs=10)
+    threading.excepthook = quiet_write_errors  # its writer thread's OSError: reported once, in one line below
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
@@ -478,9 +452,15 @@ if __name__ == "__main__":
         }
         if args.out_json:  # written to a temporary file, then renamed: never a half-written JSON
             tmp = f"{args.out_json}.{os.getpid()}.part"
-            with open(tmp, "w") as f:
-                json.dump(summary, f, allow_nan=False)
-            os.replace(tmp, args.out_json)
+            try:
+                with open(tmp, "w") as f:
+                    json.dump(summary, f, allow_nan=False)
+                os.replace(tmp, args.out_json)
+            except OSError as e:  # a full disk, a folder removed: the finished result is kept on stdout
+                if os.path.lexists(tmp):
+                    os.unlink(tmp)
+                print(json.dumps(summary, allow_nan=False), flush=True)
+                fail(f"cannot write {args.out_json}: {e.strerror}; the summary is printed on stdout", code=4)
         if args.save_model:
             torch.save({"critic": critic.state_dict(), "aux": aux.state_dict()}, f"{run_dir}/model.pt.part")
             os.replace(f"{run_dir}/model.pt.part", f"{run_dir}/model.pt")
@@ -489,4 +469,7 @@ if __name__ == "__main__":
             f"({args.num_steps} steps, {wall_s:.1f} s)"
         )
     finally:
-        writer.close()
+        try:
+            writer.close()
+        except OSError as e:  # TensorBoard's writer raises here what its thread could not write
+            fail(f"cannot write the TensorBoard log in {run_dir}: {e.strerror}", code=4)

@@ -3,11 +3,13 @@
 For each script, the version at `--base` (`git show <rev>:<script>`) and the current one (the working tree, or
 `--current <file>`) each run one short fixed command (CASES below: learning, an episode boundary, a wrapped replay
 buffer, target copies, evaluations, a checkpoint mid-run and one at the end), each from a fresh temporary folder
-holding its own copy of the script, on the CPU with one thread. Then it compares, bit for bit: the exit codes; every
+holding its own copy of the script and of the run module it imports (`runkit.py`, of the same version; none before
+it existed), on the CPU with one thread. Then it compares, bit for bit: the exit codes; every
 TensorBoard scalar, each tag, step and value, except `charts/SPS` (a clock); everything in the final `checkpoint.pt`
 and `model.pt` (networks, optimizers, replay buffer, generators, loop counters, the episode in progress), except
 the evaluation environment's action-space generator, which the scripts leave unseeded (SKIPPED_KEYS), with the
-flags (`args`) compared on the keys both versions have (a newer version may add a flag: listed, not a difference);
+flags (`args`) compared on the keys both versions have (a newer version may add a flag, or log a new scalar tag:
+listed, not a difference);
 `fqe_offline.py`'s `model.pt` and `--out-json` summary, less its `wall_s`. Text summaries (the flags table) are not
 compared. Two runs at a time (the machine has two cores).
 
@@ -53,6 +55,7 @@ CASES = (  # (label, script, flags): the label is the script, and the environmen
     ("fqe_offline.py (tts)", "fqe_offline.py", f"--algo tts --target-every 5 {FQE}"),
 )
 SCRIPTS = tuple(dict.fromkeys(script for _, script, _ in CASES))
+MODULES = ("runkit.py",)  # what the scripts import from the repository, copied beside each version's script
 SKIPPED_TAGS = {"charts/SPS"}
 # Generators that nothing seeds nor draws from, so Gymnasium seeds them from the OS on first use and two runs of one
 # version store different states: the evaluation environment's action space (evaluation is deterministic), and in
@@ -78,10 +81,13 @@ class Args:
     """also write a markdown summary to this file"""
 
 
-def run(source, script, flags, folder):
-    """Run `source` (the script's text) as `folder/<script>` from `folder`; returns (exit code, stderr, run dir)."""
+def run(source, script, flags, folder, modules):
+    """Run `source` (the script's text) as `folder/<script>` from `folder`, with the modules it imports of the same
+    version beside it ({file name: text}); returns (exit code, stderr, run dir)."""
     folder.mkdir()
     (folder / script).write_bytes(source)
+    for name, text in modules.items():
+        (folder / name).write_bytes(text)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONHASHSEED="0")
     try:
         p = subprocess.run([sys.executable, script, *flags.split()], cwd=folder, env=env, capture_output=True,
@@ -139,8 +145,9 @@ def first_diff(a, b, path, counts, skip=SKIPPED_KEYS, args_key=False):
 def scalar_diff(old, new, counts):
     """The difference at the earliest step among all tags (where a changed computation shows first), or None."""
     tags_old, tags_new = set(old) - SKIPPED_TAGS, set(new) - SKIPPED_TAGS
-    if tags_old != tags_new:
+    if tags_old - tags_new:
         return f"scalar tags only in old {sorted(tags_old - tags_new)}, only in new {sorted(tags_new - tags_old)}"
+    counts["tags only in new"] = sorted(tags_new - tags_old)  # a newer version may log more: listed, not a difference
     diffs = []
     for tag in sorted(tags_old):
         a, b = old[tag], new[tag]
@@ -165,7 +172,7 @@ def compare(old_run, new_run, skip):
         return f"DIFFERENT: exit code {code_a} vs {code_b} (stderr: {(err_a or err_b)[-300:]})"
     if code_a != 0 or dir_a is None or dir_b is None:
         return f"FAILED: both versions exited with {code_a} (stderr: {err_a[-300:]})"
-    counts = {"tensors": 0, "scalars": 0, "args only in old": [], "args only in new": []}
+    counts = {"tensors": 0, "scalars": 0, "args only in old": [], "args only in new": [], "tags only in new": []}
     if d := scalar_diff(read_scalars(dir_a), read_scalars(dir_b), counts):
         return f"DIFFERENT: {d}"
     for name in ("checkpoint.pt", "model.pt", "x.json"):
@@ -203,6 +210,9 @@ def main(args):
             new[script] = Path(args.current or ROOT / script).read_bytes()  # read once: edits later don't count
         except OSError as e:
             fail(f"cannot read {args.current or ROOT / script}: {e.strerror}")
+    # the run module the scripts import (since issue 48), of each version; a revision before it has none
+    old_modules = {m: p.stdout for m in MODULES if (p := git("show", f"{args.base}:{m}")).returncode == 0}
+    new_modules = {m: (ROOT / m).read_bytes() for m in MODULES if (ROOT / m).is_file()}
     prov = provenance()  # the commit whose scripts were just read (later edits of the tree do not count)
     if args.out_md:
         try:
@@ -212,8 +222,8 @@ def main(args):
     cases = [c for c in CASES if c[1] in args.scripts]
     results = []
     with tempfile.TemporaryDirectory(prefix="bitwise_check_") as tmp, ThreadPool(2) as pool:  # two runs at a time
-        jobs = [(source[script], script, flags, Path(tmp) / f"{i}_{side}") for i, (_, script, flags) in
-                enumerate(cases) for source, side in ((old, "old"), (new, "new"))]
+        jobs = [(source[script], script, flags, Path(tmp) / f"{i}_{side}", modules) for i, (_, script, flags) in
+                enumerate(cases) for source, side, modules in ((old, "old", old_modules), (new, "new", new_modules))]
         runs = pool.imap(lambda job: run(*job), jobs)  # in order: each case's old run, then its new one
         for label, _, flags in cases:
             line = compare(next(runs), next(runs), SKIPPED_KEYS | (SKIPPED_MINATAR if "MinAtar/" in flags else set()))

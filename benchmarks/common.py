@@ -1,7 +1,7 @@
 """What every benchmark shares: reading a run's TensorBoard scalars, provenance (commit, machine), one-line errors.
 
-Benchmarks are not tutorials, so unlike the training scripts they share this module:
-`from common import read_scalars, provenance, fail` (run them as `python benchmarks/<name>.py`).
+Benchmarks are not tutorials, so they share this module: `from common import read_scalars, provenance, fail` (run
+them as `python benchmarks/<name>.py`); its `fail` and `parse_flags` are the training scripts' (runkit.py).
 """
 
 import contextlib
@@ -16,6 +16,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.append(str(ROOT))  # runkit.py: the training scripts' run machinery, whose one-line errors these share
 
 
 def shown_dir(path):
@@ -34,9 +36,10 @@ def shown_path(path, outside="name"):
 
 
 def fail(message, code=2):
-    """Bad input or a failed benchmark: one line on stderr, then exit (2 = bad input, before any work)."""
-    print(f"{os.path.basename(sys.argv[0])}: error: {message}", file=sys.stderr)
-    sys.exit(code)
+    """runkit's one-line error path: one line on stderr, then exit (2 = bad input, before any work)."""
+    import runkit  # imported when needed: it imports torch, which a benchmark's start-up (sweep.py) need not wait for
+
+    runkit.fail(message, code)
 
 
 def gym_registry(env_ids):
@@ -66,26 +69,21 @@ def register_minatar():
 
 
 def parse_flags(cls):
-    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box); the
-    training scripts' own parse_flags, which a benchmark may not import."""
+    """runkit.parse_flags: tyro.cli, with a flag it cannot parse as one line and exit 2. tyro parses here first, so
+    that runkit (which imports torch, seconds of a report's start-up) is imported only to report a bad flag."""
     import tyro
 
-    if any(a in ("-h", "--help") for a in sys.argv[1:]):
-        return tyro.cli(cls)
     captured = io.StringIO()
     try:
         with contextlib.redirect_stderr(captured):
             flags = tyro.cli(cls)
     except SystemExit as e:
-        if not e.code:
+        if not e.code or any(a in ("-h", "--help") for a in sys.argv[1:]):
             raise
-        rows = [line.strip(" │╭╮╰╯─|+") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
-        rule = [not row.strip("-") for row in rows]  # empty, or the box's ASCII rule
-        text = [i for i, r in enumerate(rule) if not r]  # title, message lines (wrapped), helptext lines
-        start = text[1] if len(text) > 1 else len(rows)
-        end = next((i for i in range(start, len(rows)) if rule[i]), len(rows))  # the message ends at a rule
-        fail(f"{' '.join(rows[start:end]) or 'cannot parse the command line'} (see --help)")
-    sys.stderr.write(captured.getvalue())
+        import runkit
+
+        return runkit.parse_flags(cls)  # parses again, and stops with its one line
+    sys.stderr.write(captured.getvalue())  # tyro's warnings, if any
     return flags
 
 

@@ -4,15 +4,18 @@ Each run is one subprocess `python <script> --env-id E --seed K --total-timestep
 OMP_NUM_THREADS=1, started in its own job folder `<raw-dir>/<grid>/<variant>/<env>/seed<K>/`, so the script's
 `runs/<run_name>/` lands inside it. Run by run resumable:
 - a finished run (its job folder holds `result.json`, written only when the script exited 0) is never redone;
-- an interrupted one restarts from its checkpoint when the script supports it (its `--help` mentions `--resume`
-  and the folder holds `runs/*/checkpoint.pt`: `python <script> --resume runs/<run> <same flags>`), else from
-  scratch (the half run's folder is deleted first);
+- an unfinished one, whatever ended its last attempt (interrupted or failed), restarts from its checkpoint when the
+  script supports it (its `--help` mentions `--resume` and the folder holds `runs/*/checkpoint.pt`: `python
+  <script> --resume runs/<run> <same flags>`), else from scratch (the half run's folder is deleted first); a
+  checkpoint is deleted only when the script refused it on the last attempt (a resume that exited 2 with a line about
+  the checkpoint: truncated, not its own), and the attempt that starts afresh says why (`scratch_reason`);
 - a script stopped by a signal, by the runner or from outside it (a scheduler's SIGTERM or SIGUSR2, a `kill`: exit
   code 128 + the signal, or killed by one of those), is interrupted, never failed: its checkpoint stays and the next
   invocation resumes it (a SIGKILL from outside the runner, e.g. the out-of-memory killer, is a failure);
-- a failed one (any other exit code but 0 and 3, diverged) leaves `failed.json` (command, exit code, last 20 lines
-  of stderr) and is tried again, from scratch, by the next invocation; the runner exits 1 at the end when any run
-  failed or was stopped from outside, or when the report could not be written (its last line says why).
+- a failed one (any other exit code but 0 and 3, diverged: a full disk's 4, the out-of-memory killer's SIGKILL)
+  leaves `failed.json` (command, exit code, last 20 lines of stderr) and is tried again by the next invocation,
+  resumed from its last checkpoint when it has one; the runner exits 1 at the end when any run failed or was
+  stopped from outside, or when the report could not be written (its last line says why).
 `result.json` holds the exact command(s) of every attempt, the commit and the script's git blob, the machine, the
 wall time, the exit code, the start and end dates and whether the run was resumed. Commands and folders are written
 from the repository root (`python sac.py --env-id ...`, `"cwd": "benchmarks/results/sweep_raw/..."`) and the
@@ -48,8 +51,9 @@ extended with STUDY_FLAGS (`--raw-dir benchmarks/results/sweep_raw --out-md benc
     python benchmarks/sweep.py --grid walker-must --only-report --raw-dir benchmarks/results/sweep_raw \
         --out-md benchmarks/results/sample_efficiency.md                    # rewrite the report from disk
 
-A job folder that holds a run of another command (the grid changed, or two studies share --raw-dir) stops the
-runner before it starts anything.
+A job folder that holds a run of another command (the grid changed, or two studies share --raw-dir), or a record
+that cannot be read as the runner wrote it (a `result.json` or `attempts.json` truncated or hand-edited into another
+shape, a folder or a link where the runner writes a file), stops the runner before it starts anything.
 
 This file is the command line (Args, its checks, main); the grids and variants are in benchmarks/sweep_grids.py, the
 runner (job states, attempts, the launchers, the commit) in benchmarks/sweep_runner.py, the report in
@@ -91,6 +95,7 @@ from sweep_report import write_report  # noqa: E402
 from sweep_runner import (  # noqa: E402
     OWN_SBATCH,
     Stop,
+    check_records,
     check_scripts_committed,
     commit_run,
     job_done,
@@ -170,7 +175,7 @@ RUNNER_SET = ("--env-id", "--seed", "--total-timesteps", "--threads", "--resume"
 def check_script_flags(args):
     """--overrides and --flags: NAME=VALUE items, not a flag the runner sets, and every name a flag of every script
     of the grid (its --help); the values are checked by the scripts, which stop with one line and exit 2."""
-    for text in (*args.overrides, args.flags):
+    for text in (*args.overrides, *([args.flags] if args.flags else [])):  # --flags' default is '': no flags
         bad = [i for i in text.split(",") if not re.fullmatch(r"[a-z][a-z0-9-]*(=[^\s=]+)?", i)]
         if bad or not text.strip(","):
             fail(f"script flags are NAME=VALUE items joined by commas (lam=0.2,tau=0.01), got '{text}'")
@@ -265,22 +270,24 @@ def check_commands(per_grid):
                 continue
             seen.add(key)
             if j["script"] not in modules:
-                spec = importlib.util.spec_from_file_location(f"_checked_{len(modules)}", ROOT / j["script"])
-                modules[j["script"]] = module = importlib.util.module_from_spec(spec)
+                name = f"_checked_{len(modules)}"  # in sys.modules: tyro resolves the flags' types through it
+                spec = importlib.util.spec_from_file_location(name, ROOT / j["script"])
+                modules[j["script"]] = sys.modules[name] = module = importlib.util.module_from_spec(spec)
                 spec.loader.exec_module(module)
             module, saved, err, refused = modules[j["script"]], sys.argv, io.StringIO(), False
-            if not all(hasattr(module, name) for name in ("Args", "parse_flags", "check_args")):
+            if not all(hasattr(module, name) for name in ("Args", "check_args")) or "runkit" not in sys.modules:
                 continue  # not one of our scripts (a test's stand-in): its runs check their own flags
+            runkit, prog = sys.modules["runkit"], sys.modules["runkit"].PROG
             try:
                 sys.argv = [j["script"], *argv]
                 with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), \
                         warnings.catch_warnings():  # the scripts' notes ("v4 is out of date") are no news here
                     warnings.simplefilter("ignore")
-                    module.check_args(module.parse_flags(module.Args)).close()
+                    module.check_args(runkit.parse_flags(module.Args, default=module.Args())).close()
             except SystemExit:
                 refused = True
             finally:
-                sys.argv = saved
+                sys.argv, runkit.PROG = saved, prog  # this process's messages name sweep.py again
             if refused:
                 line = (err.getvalue().strip().splitlines() or ["refused"])[-1].split("error: ", 1)[-1]
                 fail(f"{j['script']} refuses the command of {j['variant']} {j['env']} seed {j['seed']}: {line}")
@@ -348,6 +355,7 @@ def grid_jobs(cli, one):
         other = stale_job(j)
         if other:
             fail(f"{j['folder']} holds a run of another command ({other}); pass another --raw-dir")
+    check_records(jobs)  # a corrupt or odd record, a folder that cannot be written: one line, before anything
     return args, grid, jobs
 
 
@@ -439,6 +447,11 @@ def main():
     command = os.environ.get(REPORT_COMMAND) or "python benchmarks/sweep.py " + shlex.join(sys.argv[1:])
     if not cli.only_report:
         check_commands(per_grid)
+    if not (cli.only_report or cli.dry_run):  # the first write; a folder os.access calls writable may not be (/proc)
+        try:
+            Path(cli.raw_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            fail(f"cannot make --raw-dir {cli.raw_dir}: {e.strerror}; pass another --raw-dir")
     for warning in WARNINGS:
         print(warning, file=sys.stderr)
     if cli.dry_run:
@@ -446,6 +459,9 @@ def main():
         return 0
     args = per_grid[0][0]
     if args.only_report:
+        if args.grid in STUDY_GRIDS:  # the page covers every study grid with a finished run: their records too
+            check_records([j for g in STUDY_GRIDS if g != args.grid for j in list_jobs(g, GRIDS[g], args.raw_dir)],
+                          writes=False)
         write_report(args, command, rewritten=not os.environ.get(REPORT_COMMAND))
         return 0
     t0 = time.time()

@@ -23,6 +23,10 @@ VARIANTS = {
     "DouBel": ("sac_doubel.py", ()),  # --target-every 10 --lam 0.1 are its defaults
     "DouBel (NB)": ("sac_doubel_nb.py", ()),
     "DouBel (H3)": ("sac_doubel.py", ("--critic-layers", "3")),
+    # the temperature's target at -dim(A) = -6 on Walker2d (stable-baselines3's and the SAC paper's default), where
+    # the scripts' default is MBPO's -3 (Table 3)
+    "SAC (entropy -6)": ("sac.py", ("--target-entropy", "-6")),
+    "DouBel (entropy -6)": ("sac_doubel.py", ("--target-entropy", "-6")),
     "DouBel (NB, H3)": ("sac_doubel_nb.py", ("--critic-layers", "3")),
     "SAC + BC (T10)": ("sac_bc.py", ()),  # --target-every 10 is its default
     "DQN": ("dqn.py", ()),
@@ -104,6 +108,21 @@ GRIDS = {
                              "([sb3_baseline.md](sb3_baseline.md))"),
     "walker-500k-h3": Grid(("DouBel (H3)", "SAC (H3)"), ("Walker2d-v4",), (1, 2, 3, 4, 5), 500_000,
                            common_flags=("--checkpoint-every", "10000")),
+    # Is the paper's weaker SAC its target entropy? Table 3 gives MBPO's -3 (walker-500k's runs); stable-baselines3,
+    # whose SAC the paper used, defaults to -dim(A) = -6. --save-model: seed 1's policies are committed to watch
+    "walker-500k-entropy": Grid(("SAC (entropy -6)", "DouBel (entropy -6)"), ("Walker2d-v4",), (1, 2, 3, 4, 5),
+                                500_000, common_flags=("--checkpoint-every", "10000", "--save-model"),
+                                note="Seed 1 of both variants started on 4dc705f's scripts, before the machinery moved "
+                                     "into runkit.py, and was stopped at 110,468 and 88,063 steps; it resumes on the "
+                                     "runkit.py scripts, which `python benchmarks/bitwise_check.py --base d00ab40` "
+                                     "found to compute the same, bit for bit ([bitwise_check.md](bitwise_check.md)); "
+                                     "such a run is marked ✱ in the last table"),
+    # Table 2's DouBel (NB) cell at the paper's budget (walker-500k has its SAC and DouBel)
+    "walker-500k-nb": Grid(("DouBel (NB)",), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,
+                           common_flags=("--checkpoint-every", "10000", "--save-model")),
+    # Table 2's SAC (T10) cell (381 ± 191): does the fast hard target stay broken at 500K steps, or recover?
+    "walker-500k-t10": Grid(("SAC (T10)",), ("Walker2d-v4",), (1, 2, 3), 500_000,
+                            common_flags=("--checkpoint-every", "10000", "--save-model")),
     # App. A.4 / Fig. 9: the target network replaced every gradient step (the DQN scripts' default) in every variant
     "dqn-a4": Grid(("DQN", "DQN + DouBel (lam 0.05)", "DQN + DouBel (lam 0.1)", "DQN + DouBel (lam 0.2)"),
                    ("MinAtar/Breakout-v1", "MinAtar/SpaceInvaders-v1", "LunarLander-v3"), (1, 2, 3), 100_000,

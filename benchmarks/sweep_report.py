@@ -164,8 +164,11 @@ def late_bellman(scalars, frac=0.5):
 # difference is not significant (on Ant, its SAC above its DouBel); the others hold for every environment.
 TABLE2_PAIRS = [("DouBel", "SAC (T10)"), ("DouBel", "SAC"), ("DouBel (NB)", "SAC"), ("SAC", "SAC (T10)"),
                 ("DouBel (H3)", "SAC (H3)")]
-HEADLINES = [("DouBel", "SAC"), ("DouBel (H3)", "SAC (H3)")]  # the 500K grids' question, one plain sentence each
+# the 500K grids' question, one plain sentence each
+HEADLINES = [("DouBel", "SAC"), ("DouBel (H3)", "SAC (H3)"), ("DouBel (entropy -6)", "SAC (entropy -6)")]
 OTHER_CLAIMS = [
+    ("DouBel (entropy -6)", "SAC (entropy -6)", "return", "Table 2 / Sec. 6.2 (DouBel > SAC), here with "
+     "stable-baselines3's target entropy -dim(A) in both"),
     # App. A.4 / Fig. 9 (20 runs each, the target replaced at every gradient step)
     ("DQN + DouBel (lam 0.2)", "DQN + DouBel (lam 0.1)", "return", "App. A.4 / Fig. 9: \"the value of lambda = 0.2 "
      "seems to perform best on all the tasks\""),
@@ -304,13 +307,21 @@ def dirty_scripts_line(results):
             + (f"; {unknown} not checkable here (commit or blob missing)" if unknown else "") + ")")
 
 
+def version(attempt):
+    """The code an attempt ran, by git blob: the script's, and since issue 48 the run module's it imports
+    (`abc1234` + runkit.py `def5678`); an attempt recorded before has the script's alone, which then held it all."""
+    modules = attempt.get("module_blobs") or {}
+    return f"`{attempt.get('script_blob', '?')[:7]}`" + "".join(f" + {m} `{b[:7]}`" for m, b in sorted(modules.items()))
+
+
 def provenance_lines(runs):
     """Every finished run: its attempts, whether it resumed from a checkpoint, the script versions it ran under."""
     crossed = []
     out = ["<details><summary>Every finished run: attempts, script versions, wall time</summary>", "",
            "A stopped run resumes from its checkpoint, exactly (resumed), or starts afresh when it had none (the "
-           "partial run is deleted). The script versions (git blobs) are those of the attempts the run's steps come "
-           "from; a second one is marked ✱ (the run was resumed under a newer script), and `git diff` of the last "
+           "partial run is deleted). The script versions (git blobs of the script, and of the run module it imports "
+           "where it does) are those of the attempts the run's steps come from; a second one is marked ✱ (the run "
+           "was resumed under a newer script), and `git diff` of the last "
            "commits in brackets shows what changed in the script between them.", "",
            "| variant | env | seed | final return | attempts (resumed) | script versions (last commit) | wall min |",
            "|---|---|---|---|---|---|---|"]
@@ -318,7 +329,7 @@ def provenance_lines(runs):
         for job, result, scalars in sorted(rs, key=lambda r: r[0]["seed"]):
             attempts = result.get("attempts", [])
             made = made_attempts(attempts)  # the attempts whose steps the run holds (earlier ones were deleted)
-            blobs = list(dict.fromkeys(a.get("script_blob", "?")[:7] for a in made))
+            blobs = list(dict.fromkeys(version(a) for a in made))
             commits = list(dict.fromkeys(a.get("script_last_commit", "?") for a in made))
             if len(blobs) > 1:
                 crossed.append(f"{lab} {env} seed {job['seed']}")
@@ -326,7 +337,7 @@ def provenance_lines(runs):
             wall = run_wall_s(attempts) if attempts else result.get("wall_s", 0.0)
             out.append(f"| {lab} | {env} | {job['seed']} | {num(fe[1]) if fe else '-'} | {len(attempts) or 1} "
                        f"({sum(bool(a.get('resumed')) for a in attempts)}) | "
-                       + (", ".join(f"`{b}`" + (" ✱" if i else "") for i, b in enumerate(blobs)) or "-")
+                       + (", ".join(b + (" ✱" if i else "") for i, b in enumerate(blobs)) or "-")
                        + f" ({', '.join(commits) or '-'}) | {wall / 60:.1f} |")
     out += ["", (f"Resumed under a newer script version: {', '.join(crossed)}." if crossed else
                  "No run was resumed under another script version."), "", "</details>", ""]
@@ -835,7 +846,11 @@ def losses_figure(path, env, g, labels, runs):
             "ran away shows.", ""]
 
 
-MILESTONE_GRIDS = ("walker-500k", "walker-500k-h3")  # when does an ordering appear, if it does?
+MILESTONE_GRIDS = ("walker-500k", "walker-500k-h3", "walker-500k-entropy", "walker-500k-nb", "walker-500k-t10")
+
+
+def dqn_grid(grid):
+    return all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
 
 
 def headline_lines(env, labels, finals, budget):
@@ -923,6 +938,73 @@ def dips_lines(env, labels, runs, budget):
     return lines + [""] if len(lines) > 6 else []
 
 
+def training_return(scalars, budget, window=50_000):
+    """The mean of charts/episodic_return over the training episodes that ended in the last `window` steps (the
+    stochastic policy, as it trained), or None."""
+    vals = [v for s, v in scalars.get("charts/episodic_return", []) if s > budget - window]
+    return float(np.mean(vals)) if vals else None
+
+
+def eval_mean(scalars):
+    """The mean of every eval/episodic_return of the run (the area under its learning curve, per evaluation)."""
+    vals = [v for _, v in scalars.get("eval/episodic_return", [])]
+    return float(np.mean(vals)) if vals else None
+
+
+READINGS = (("final evaluation", lambda sc, budget: (final_eval(sc) or (None, None))[1]),
+            ("training episodes, last 50K steps", training_return),
+            ("mean of all evaluations", lambda sc, budget: eval_mean(sc)))
+
+
+def readings_lines(env, labels, runs, budget, pairs):
+    """The 500K grids: each variant under three readings of the paper's "mean episodic return", and each pair's
+    difference under each, with its 95% Welch-t CI, so that no verdict hangs on one reading of the metric."""
+    per = {lab: [[f(r[2], budget) for r in runs.get((env, lab), [])] for _, f in READINGS] for lab in labels}
+    per = {lab: [[v for v in vals if v is not None] for vals in rows] for lab, rows in per.items()}
+    lines = [f"#### {env}: three readings of the return", "",
+             "Table 2 reports a \"mean episodic return\" after 500K steps. Per run: its final deterministic "
+             "evaluation (the tables above), the mean return of the training episodes (the stochastic policy) that "
+             "ended in the last 50K steps (`charts/episodic_return`), and the mean of all its evaluations (the area "
+             "under its curve). Mean ± 95% t CI over the runs.", "",
+             "| variant | " + " | ".join(name for name, _ in READINGS) + " |", "|---|" + "---|" * len(READINGS)]
+    for lab in labels:
+        if any(per[lab]):
+            lines.append(f"| {lab} | " + " | ".join(fmt_n(vals, none="-") for vals in per[lab]) + " |")
+    lines.append("")
+    for a, b in pairs:
+        cells = []
+        for i, (name, _) in enumerate(READINGS):
+            ci = diff_ci(per[a][i], per[b][i])
+            cells.append(f"{name} {num(ci[0])} [{num(ci[1])}, {num(ci[2])}]" if ci else f"{name}: fewer than 2 runs")
+        lines.append(f"- {a} − {b}: " + "; ".join(cells) + ".")
+    return lines + [""]
+
+
+def temperature_lines(env, labels, runs, budget, window=50_000):
+    """The SAC grids at 500K: the temperature (losses/alpha) and the policy's entropy (losses/entropy, logged since
+    the entropy study) over the last 50K steps, per variant: what the target entropy changes."""
+    rows = []
+    for lab in labels:
+        rs = runs.get((env, lab), [])
+        alpha = [np.mean(v) for r in rs if (v := [x for s, x in r[2].get("losses/alpha", []) if s > budget - window])]
+        ent = [np.mean(v) for r in rs if (v := [x for s, x in r[2].get("losses/entropy", []) if s > budget - window])]
+        if alpha:
+            rows.append(f"| {lab} | {fmt_ci3(alpha)} | "
+                        f"{fmt_ci3(ent) if ent else '- (not logged by the scripts of these runs)'} |")
+    if not rows:
+        return []
+    return [f"#### {env}: the temperature and the policy's entropy, last 50K steps", "",
+            "Per run, the mean of `losses/alpha` and of `losses/entropy` (the batch's mean -log pi(a|s)) over the "
+            "last 50K steps; mean ± 95% t CI over the runs.", "",
+            "| variant | alpha | entropy |", "|---|---|---|", *rows, ""]
+
+
+def fmt_ci3(vals):
+    """mean ± CI of small quantities (alpha, entropy), three significant digits."""
+    m, h = mean_ci(vals)
+    return f"{m:.3g} ± {h:.2g} (n={len(vals)})" if np.isfinite(h) else f"{m:.3g} (n={len(vals)})"
+
+
 def env_lines(out, g, grid, env, jobs, runs, facts=None):
     """One environment of a grid: the summary, the final-return table, the orderings, the Bellman table, the
     figures (written beside the page, out); facts (a dict) gets the environment's verdicts and value counts."""
@@ -960,6 +1042,10 @@ def env_lines(out, g, grid, env, jobs, runs, facts=None):
         table = headline_lines(env, labels, finals, grid.total_timesteps) + table
         table += milestone_lines(env, labels, runs, grid.total_timesteps, claims_for(env, labels))
         table += dips_lines(env, labels, runs, grid.total_timesteps)
+        pairs = [(a, b) for a, b, what, _ in claims_for(env, labels) if what == "return"]
+        table += readings_lines(env, labels, runs, grid.total_timesteps, pairs)
+        if not dqn_grid(grid):
+            table += temperature_lines(env, labels, runs, grid.total_timesteps)
     dqn = all(VARIANTS[v][0].startswith("dqn") for v in grid.variants)
     table += bellman_table(labels, [runs.get((env, lab), []) for lab in labels], grid.total_timesteps, dqn)
     values, counts = value_table(env, labels, runs) if dqn else ([], {})
@@ -973,6 +1059,89 @@ def env_lines(out, g, grid, env, jobs, runs, facts=None):
             + returns_figure(out.parent / f"{figure}_returns.png", env, g, labels, runs)
             + (losses_figure(out.parent / f"{figure}_losses.png", env, g, labels, runs) if dqn else
                bellman_figure(out.parent / f"{figure}_bellman.png", env, g, labels, runs)))
+
+
+def entropy_lines(raw_dir, grid, runs):
+    """walker-500k-entropy's question, as a 2x2: (SAC, DouBel) x (MBPO's target entropy -3, walker-500k's runs of the
+    same seeds; stable-baselines3's -dim(A) = -6, this grid's), the paper's cells beside them, and three sentences:
+    is SAC at -6 below SAC at -3, is the paper's SAC inside SAC at -6's interval, does DouBel > SAC hold at -6."""
+    env, budget = grid.envs[0], grid.total_timesteps
+    base = [j for j in list_jobs("walker-500k", GRIDS["walker-500k"], raw_dir, seeds=grid.seeds) if job_done(j)]
+    cells = {(v, "-3"): [final_eval(load_run(j)[1]) for j in base if j["variant"] == v] for v in ("SAC", "DouBel")}
+    for v in ("SAC", "DouBel"):
+        cells[(v, "-6")] = [final_eval(r[2]) for r in runs.get((env, f"{v} (entropy -6)"), [])]
+    cells = {k: [f[1] for f in fs if f is not None] for k, fs in cells.items()}
+    lines = [f"### {env}: the target entropy, -3 (MBPO's, Table 3: the scripts' default) against -6 (-dim(A): "
+             "stable-baselines3's default, the library the paper's SAC is)", "",
+             f"Final deterministic evaluation at {budget:,} steps; mean ± 95% t CI (n runs), IQM from 5 runs on. "
+             f"Target -3: the runs of grid `walker-500k` with this grid's seeds ({grid.seeds[0]}-{grid.seeds[-1]}; "
+             "all 8 of its seeds are on [walker_500k.md](walker_500k.md)); target -6: this grid's.", "",
+             "| variant | target -3 | target -6 | paper Table 2 (20 runs) |", "|---|---|---|---|"]
+    for v in ("SAC", "DouBel"):
+        row = []
+        for t in ("-3", "-6"):
+            vals = cells[(v, t)]
+            cell = fmt_n(vals, none="(no finished run)")
+            if len(vals) >= 5:
+                m, lo, hi = iqm_ci(vals)
+                cell += f"; IQM {num(m)} [{num(lo)}, {num(hi)}]"
+            row.append(cell)
+        lines.append(f"| {v} | {row[0]} | {row[1]} | {table2_cell(env, v)} |")
+    lines.append("")
+
+    def sentence(a, b, name_a, name_b, lower_is_news):
+        ci = diff_ci(cells[a], cells[b])
+        if ci is None:
+            return f"- {name_a} against {name_b}: not testable yet (fewer than 2 finished runs on a side)."
+        nums = f"difference {num(ci[0])}, 95% Welch CI [{num(ci[1])}, {num(ci[2])}]"
+        word = ("below" if ci[2] < 0 else "above" if ci[1] > 0 else "not significantly different from")
+        return f"- {name_a} is {word} {name_b}: {nums}."
+
+    lines.append(sentence(("SAC", "-6"), ("SAC", "-3"), "SAC at target -6", "SAC at target -3", True))
+    lines.append(sentence(("DouBel", "-6"), ("DouBel", "-3"), "DouBel at target -6", "DouBel at target -3", True))
+    m, h = mean_ci(cells[("SAC", "-6")])
+    paper_m, paper_h = (float(x) for x in table2_cell(env, "SAC").split(" ± "))
+    if np.isfinite(h):
+        inside = m - h <= paper_m <= m + h
+        lines.append(f"- The paper's SAC, {num(paper_m)} ± {num(paper_h)}, is {'inside' if inside else 'outside'} "
+                     f"SAC at -6's 95% interval [{num(m - h)}, {num(m + h)}].")
+    else:
+        lines.append("- Whether the paper's SAC lies inside SAC at -6's interval: not testable yet.")
+    lines.append(sentence(("DouBel", "-6"), ("SAC", "-6"), "DouBel at target -6", "SAC at target -6", False))
+    return lines + [""]
+
+
+def other_grid_finals(raw_dir, grid_name, variant, seeds):
+    """{seed: final evaluation} of another grid's finished runs of `variant` (a page that compares across grids)."""
+    out = {}
+    for j in list_jobs(grid_name, GRIDS[grid_name], raw_dir, seeds=seeds):
+        if j["variant"] == variant and job_done(j) and (f := final_eval(load_run(j)[1])) is not None:
+            out[j["seed"]] = f[1]
+    return out
+
+
+def against_lines(raw_dir, grid, runs, label, paper_label, others):
+    """walker-500k-nb and walker-500k-t10: the grid's one variant against its Table 2 cell and against walker-500k's
+    runs of the same seeds (others: their labels there), each difference with its 95% Welch-t CI."""
+    env = grid.envs[0]
+    mine = [f[1] for r in runs.get((env, label), []) if (f := final_eval(r[2])) is not None]
+    m, h = mean_ci(mine)
+    paper = table2_cell(env, paper_label)
+    lines = [f"### {env}: {label} against Table 2 and against walker-500k's runs", ""]
+    if paper != "-":
+        pm, ph = (float(x) for x in paper.split(" ± "))
+        lines.append(f"- {label}: {fmt_n(mine)}; the paper's {paper} (20 runs) is "
+                     + ("not testable yet." if not np.isfinite(h) else
+                        f"{'inside' if m - h <= pm <= m + h else 'outside'} its 95% interval [{num(m - h)}, "
+                        f"{num(m + h)}]."))
+    for other in others:
+        theirs = list(other_grid_finals(raw_dir, "walker-500k", other, grid.seeds).values())
+        ci = diff_ci(mine, theirs)
+        lines.append(f"- {label} − {other} (walker-500k, seeds {grid.seeds[0]}-{grid.seeds[-1]}, {fmt_n(theirs)}): "
+                     + (f"{num(ci[0])}, 95% Welch CI [{num(ci[1])}, {num(ci[2])}]: "
+                        + ("higher" if ci[1] > 0 else "lower" if ci[2] < 0 else "undecided") + "."
+                        if ci else "not testable yet (fewer than 2 finished runs on a side)."))
+    return lines + [""]
 
 
 def grid_lines(args, out, g, dirs):
@@ -997,6 +1166,12 @@ def grid_lines(args, out, g, dirs):
         return (lines + variants_lines(grid) + [f"Nothing finished yet. Run: `{rerun}`", ""]
                 + progress_lines(grid, jobs))
     lines += grid_runs_lines(grid, runs)
+    if g == "walker-500k-entropy":
+        lines += entropy_lines(args.raw_dir, grid, runs)
+    if g == "walker-500k-nb":
+        lines += against_lines(args.raw_dir, grid, runs, "DouBel (NB)", "DouBel (NB)", ("DouBel", "SAC"))
+    if g == "walker-500k-t10":
+        lines += against_lines(args.raw_dir, grid, runs, "SAC (T10)", "SAC (T10)", ("SAC", "DouBel"))
     facts, per_env = {}, []
     for env in grid.envs:
         per_env += env_lines(out, g, grid, env, jobs, runs, facts)

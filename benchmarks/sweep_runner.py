@@ -28,7 +28,8 @@ TIME_FORMAT = "%Y-%m-%d %H:%M:%S UTC"  # the attempts' start and end dates
 DIVERGED = 3
 # A script stopped by a signal: it exits 128 + the signal after writing its checkpoint (SIGINT, SIGTERM, SIGUSR2:
 # the training scripts' stop signals), or one of them killed it (its last periodic checkpoint stays). Not SIGKILL:
-# from outside the runner that is the out-of-memory killer, and resuming would only meet it again.
+# from outside the runner that is the out-of-memory killer, a failure (failed.json, the runner's exit code 1); the
+# next invocation resumes it from its last periodic checkpoint all the same, like any failed run that has one.
 STOPPED = {128 + s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)} | {
     -s for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)}
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # USR2: a local sweep inside an sbatch job
@@ -48,15 +49,148 @@ def shown_cmd(cmd):
 def stale_job(job):
     """A job folder that holds a run of another command (the grid changed, or --raw-dir mixes two studies)."""
     p = Path(job["folder"]) / "attempts.json"
-    if not p.exists():
+    try:
+        attempts = json.loads(p.read_bytes()) if p.exists() else []
+    except (OSError, ValueError, RecursionError):  # check_records says what is wrong with it
         return None
-    first = (json.loads(p.read_text()) or [{}])[0].get("cmd")
-    if not first:  # nothing to compare with (a journal written by hand, or by an older runner)
-        return None
+    first = attempts[0] if isinstance(attempts, list) and attempts else {}
+    first = first.get("cmd") if isinstance(first, dict) else None
+    if not (first and isinstance(first, list) and all(isinstance(c, str) for c in first)):
+        return None  # nothing to compare with (a journal written by hand, or by an older runner)
     argv = first[2:]
     if argv[:1] == ["--resume"]:  # a first attempt that resumed (its journal was lost): compare what follows
         argv = argv[2:]
     return None if argv == job["argv"] else " ".join(first[1:])
+
+
+RECORDS = {"result.json": "fix it, or remove it and the job runs again",
+           "attempts.json": "fix it, or remove it (the job's journal of attempts; its run stays)",
+           "failed.json": "remove it (it only reports the last failure)"}
+ATTEMPT_KEYS = {"resumed": ((bool,), "true or false"), "rc": ((int, type(None)), "an integer or null"),
+                "wall_s": ((int, float), "a number"), "start": ((str, type(None)), "a date or null"),
+                "commit": ((str,), "a string"), "script_blob": ((str,), "a string"),
+                "script_last_commit": ((str,), "a string"), "machine": ((str,), "a string"),
+                "checkpoint_refused": ((str,), "a string")}
+RESULT_KEYS = {"wall_s": ((int, float), "a number"), "commit": ((str,), "a string"), "diverged": ((bool,), "true or "
+               "false"), "diverged_line": ((str,), "a string"), "script": ((str,), "a string")}
+
+
+def typed(record, keys):
+    """'"KEY" VALUE, not TYPE' for the first key of the record (a dict) not of its type, or None (a missing key is
+    no concern here)."""
+    for key, (kinds, what) in keys.items():
+        if key in record and type(record[key]) not in kinds:
+            return f'"{key}" {json.dumps(record[key])[:40]}, not {what}'
+    return None
+
+
+def attempts_problem(attempts, journal=True):
+    """Why a list of attempts (attempts.json, the journal; result.json's "attempts", all ended) is not what the
+    runner and the report read, or None."""
+    if not isinstance(attempts, list):
+        return f"holds {type(attempts).__name__}, not a list of attempts"
+    for i, a in enumerate(attempts, 1):
+        if not isinstance(a, dict):
+            return f"has attempt {i} as {type(a).__name__}, not an object"
+        why = typed(a, ATTEMPT_KEYS)
+        cmd, blobs = a.get("cmd", []), a.get("module_blobs") or {}
+        if why is None and not (isinstance(cmd, list) and all(isinstance(c, str) for c in cmd)):
+            why = '"cmd" not a list of strings'
+        if why is None and not (isinstance(blobs, dict) and all(isinstance(b, str) for b in blobs.values())):
+            why = '"module_blobs" not an object of strings'
+        if why is None and journal and "rc" not in a:  # running, or its runner was killed: closed from its start
+            try:
+                time.strptime(a.get("start"), TIME_FORMAT)
+            except (TypeError, ValueError):
+                why = f'no "rc" and no "start" date ({TIME_FORMAT})'
+        if why:
+            return f"has attempt {i} with {why}"
+    return None
+
+
+def result_problem(result):
+    """Why result.json's content is not what the report reads (its "machine", its wall time), or None."""
+    if not isinstance(result, dict):
+        return f"holds {type(result).__name__}, not an object"
+    if not isinstance(result.get("machine"), str):
+        return 'has no "machine" string'
+    if "attempts" in result:
+        why = attempts_problem(result["attempts"], journal=False)
+        if why:
+            return f'has "attempts" that {why}'
+    elif type(result.get("wall_s")) not in (int, float):
+        return 'has neither "attempts" nor a "wall_s" number'
+    why = typed(result, RESULT_KEYS)
+    return why and f"has {why}"
+
+
+def record_problem(path):
+    """Why a job folder's record (result.json, attempts.json, failed.json) cannot be read as the runner and the report
+    read it, or None (also when it does not exist)."""
+    if not os.path.lexists(path):
+        return None
+    if not path.is_file():
+        return ("is a folder, not a file" if path.is_dir() else "is a link to nothing" if path.is_symlink() else
+                "is not a regular file")
+    if path.name == "failed.json":  # never read: it reports the last failure to people
+        return None
+    try:
+        content = json.loads(path.read_bytes())
+    except OSError as e:
+        return f"cannot be read ({e.strerror})"
+    except (ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        return f"is not JSON (truncated or corrupt? {type(e).__name__})"
+    return (result_problem if path.name == "result.json" else attempts_problem)(content)
+
+
+def folder_problem(folder):
+    """Why the job folder cannot be made or written (the runner writes in it and its lock beside it), or None."""
+    p = folder
+    while not os.path.lexists(p):
+        p = p.parent
+    if not p.is_dir():
+        return (f"{folder} is not a folder: remove it" if p == folder else
+                f"cannot make {folder}: {p} is not a folder; remove it") + " or pass another --raw-dir"
+    for d in (p, p.parent) if p == folder else (p,):
+        if not os.access(d, os.W_OK | os.X_OK):
+            return f"cannot write in {d} (for {folder}): make it writable or pass another --raw-dir"
+    return None
+
+
+def check_records(jobs, writes=True):
+    """Every record of the jobs' folders as the runner and the report read it (JSON of the right shape, files not
+    folders), and with writes every entry the runner writes (the folder, its lock, stdout.log and stderr.log, a
+    record's temporary file), before any job starts and before anything is written: a bad one is one line naming
+    the file and what to do, and exit 2."""
+    for job in jobs:
+        folder = Path(job["folder"])
+        for name, remedy in RECORDS.items():
+            why = record_problem(folder / name)
+            if why:
+                fail(f"{folder / name} {why}: {remedy}")
+        if not writes:
+            continue
+        lock = folder.parent / f".{folder.name}.lock"
+        if os.path.lexists(lock) and (lock.is_symlink() or not lock.is_file()):
+            fail(f"{lock}, the runner's lock of {folder.name}, is {'a link' if lock.is_symlink() else 'not a file'}: "
+                 "remove it")
+        if job_done(job):
+            continue
+        why = folder_problem(folder)
+        if why:
+            fail(why)
+        for name in ("stdout.log", "stderr.log"):
+            log = folder / name
+            if os.path.lexists(log) and (log.is_symlink() or not log.is_file()):
+                fail(f"{log} is {'a link' if log.is_symlink() else 'not a file'} (the runner appends to it and "
+                     "writes through no link): remove it")
+        for path in (folder / f"{n}.tmp" for n in RECORDS):  # write_json removes a file or a link there
+            if path.is_dir() and not path.is_symlink():
+                fail(f"{path} is a folder, where the runner writes a file: remove it")
+        for path in sorted(folder.glob("runs/*/.lock")) + sorted(folder.glob("runs/*/*.tmp")):  # the script's
+            if path.is_symlink() or path.is_dir():
+                fail(f"{path} is {'a link' if path.is_symlink() else 'a folder'}, where the script writes a file: "
+                     "remove it")
 
 
 def script_state(script):
@@ -71,13 +205,25 @@ def script_state(script):
     return "ok" if dirty.returncode == 0 else "modified"
 
 
+MODULES = ("runkit.py",)  # the repository's modules a script may import: what ran is the script and these
+
+
 def script_identity(script):
-    """The git blob hash of the script as it is on disk now (what exactly ran) and its last commit."""
+    """The git blob hashes of the script as it is on disk now and of each module of MODULES it imports (what exactly
+    ran: the training scripts import runkit.py), and the script's last commit."""
     path = ROOT / script
-    blob = subprocess.run(["git", "hash-object", str(path)], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    blob = lambda p: subprocess.run(["git", "hash-object", str(p)], cwd=ROOT, capture_output=True,
+                                    text=True).stdout.strip()
     last = subprocess.run(["git", "log", "-1", "--format=%h", "--", script], cwd=ROOT, capture_output=True,
                           text=True).stdout.strip()
-    return {"script_blob": blob, "script_last_commit": last or "?"}
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        text = ""
+    imported = [m for m in MODULES if (ROOT / m).is_file() and any(
+        line.startswith((f"from {m[:-3]} import ", f"import {m[:-3]}")) for line in text.splitlines())]
+    return {"script_blob": blob(path), "module_blobs": {m: blob(ROOT / m) for m in imported},
+            "script_last_commit": last or "?"}
 
 
 _HELP_CACHE = {}
@@ -103,32 +249,71 @@ def child_env():
     return dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
 
+NEW_FILE = os.O_WRONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC  # never through a link someone planted there
+
+
 def write_json(path, obj):
-    """Atomic: a temporary file renamed over the target, so a kill never leaves half a JSON."""
-    tmp = Path(str(path) + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
+    """Atomic: a temporary file renamed over the target, so a kill never leaves half a JSON. The temporary file is
+    made anew (an entry already at its name, a file or a link, is removed first, never written through)."""
+    tmp = str(path) + ".tmp"
+    if os.path.islink(tmp) or os.path.isfile(tmp):
+        os.unlink(tmp)
+    with os.fdopen(os.open(tmp, NEW_FILE | os.O_EXCL, 0o644), "w") as f:
+        f.write(json.dumps(obj, indent=1) + "\n")
     os.replace(tmp, path)
 
 
-def prepare(job):
-    """Decide how the job (not finished) starts: resume from its checkpoint, or from scratch in a clean folder.
+def open_log(path):
+    """The job's stdout.log or stderr.log, appended to; a link at its name is refused (OSError), not followed."""
+    return os.fdopen(os.open(path, NEW_FILE | os.O_APPEND, 0o644), "a")
 
-    Returns the command (argv list, run with cwd = the job folder) and whether it resumes.
+
+def refusal_line(lines):
+    """The script's last error line when it refuses the checkpoint it was asked to resume (runkit.py's `--resume
+    <dir>: checkpoint.pt ...` lines, and an episode that cannot be replayed), else None. Not `the run is finished`
+    (the run is done), nor a refusal of the command or the folder (another flag, not writable, in use)."""
+    errors = [line.strip() for line in lines if ": error: " in line]
+    last = errors[-1] if errors else ""
+    if ": error: --resume" in last and ("checkpoint.pt" in last or "cannot be resumed" in last) and (
+            "the run is finished" not in last):
+        return last
+    return None
+
+
+def refused_checkpoint(folder, attempts):
+    """The script's line refusing the job's checkpoint, when the last attempt was a resume that it refused (exit 2),
+    else None: the only case in which a run with a checkpoint starts again from scratch."""
+    last = attempts[-1] if attempts else {}
+    if not (last.get("resumed") and last.get("rc") == 2):
+        return None
+    return last.get("checkpoint_refused") or refusal_line(tail(Path(folder) / "stderr.log"))
+
+
+def prepare(job):
+    """Decide how the job (not finished) starts: resume from its checkpoint, whatever ended the attempt before
+    (stopped, failed: a full disk, the out-of-memory killer), or from scratch in a clean folder when it has none, its
+    script has no --resume, or the script refused the checkpoint on the last attempt.
+
+    Returns the command (argv list, run with cwd = the job folder), whether it resumes, and why a checkpoint was
+    not resumed (None when there was none to resume, or it resumes).
     """
     folder = Path(job["folder"])
     script = str(ROOT / job["script"])
     ckpts = sorted(folder.glob("runs/*/checkpoint.pt"))
-    failed = (folder / "failed.json").exists()
-    if ckpts and not failed and supports_resume(job["script"]):
-        run = ckpts[-1].parent.relative_to(folder)
-        return [sys.executable, script, "--resume", str(run), *job["argv"]], True
     attempts = load_attempts(folder)
+    refused = refused_checkpoint(folder, attempts) if ckpts else None
+    resumable = bool(ckpts) and supports_resume(job["script"])
+    if resumable and not refused:
+        run = ckpts[-1].parent.relative_to(folder)
+        return [sys.executable, script, "--resume", str(run), *job["argv"]], True, None
+    reason = (f"the script refused the checkpoint: {refused}" if refused else
+              f"{job['script']} has no --resume, so its checkpoint cannot be resumed" if ckpts else None)
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
     if attempts:  # the journal of earlier (interrupted / failed) attempts survives the clean-up
         write_json(folder / "attempts.json", attempts)
-    return [sys.executable, script, *job["argv"]], False
+    return [sys.executable, script, *job["argv"]], False, reason
 
 
 def load_attempts(folder, last_write=None, close=False):
@@ -174,9 +359,21 @@ class Attempt:
         self.stopping = False  # the runner stops the script
         self.outcome = None
 
+    def where(self):
+        return f"{self.job['variant']} {self.job['env']} seed {self.job['seed']}"
+
     def start(self):
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self.lock = open(self.folder.parent / f".{self.folder.name}.lock", "w")  # outside the folder prepare() wipes
+        lock = self.folder.parent / f".{self.folder.name}.lock"  # outside the folder prepare() wipes
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:  # check_records has found the folder writable: a file system that says otherwise
+            print(f"skips {self.where()}: cannot make {self.folder} ({e.strerror})", flush=True)
+            return False
+        try:
+            self.lock = os.fdopen(os.open(lock, NEW_FILE, 0o644), "w")
+        except OSError as e:  # a link or a folder there (check_records refuses them before any job starts)
+            print(f"skips {self.where()}: cannot open its lock {lock} ({e.strerror}): remove it", flush=True)
+            return False
         try:
             fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -192,16 +389,32 @@ class Attempt:
             self.release()
             return False
         written = last_write(self.folder)  # before prepare(), which may delete a half run
-        self.cmd, self.resumed = prepare(self.job)
+        self.cmd, self.resumed, reason = prepare(self.job)
+        try:
+            self.stdout = open_log(self.folder / "stdout.log")
+        except OSError as e:  # a link there (check_records refuses it before any job starts)
+            print(f"skips {self.where()}: cannot open {self.folder / 'stdout.log'} ({e.strerror}): remove it",
+                  flush=True)
+            self.release()
+            return False
+        try:
+            self.stderr = open_log(self.folder / "stderr.log")
+        except OSError as e:
+            print(f"skips {self.where()}: cannot open {self.folder / 'stderr.log'} ({e.strerror}): remove it",
+                  flush=True)
+            self.stdout.close()
+            self.release()
+            return False
         self.attempts = load_attempts(self.folder, written, close=True)
         self.record = {"cmd": shown_cmd(self.cmd), "cwd": shown_path(self.folder, outside="path"),
                        "resumed": self.resumed, "start": time.strftime(TIME_FORMAT, time.gmtime()),
+                       **({"scratch_reason": reason} if reason else {}),
                        **script_identity(self.job["script"]), **provenance()}
+        if reason:
+            print(f"{self.where()} starts from scratch: {reason}", flush=True)
         self.attempts.append(self.record)
         write_json(self.folder / "attempts.json", self.attempts)
         self.t0 = time.time()
-        self.stdout = open(self.folder / "stdout.log", "a")
-        self.stderr = open(self.folder / "stderr.log", "a")
         # its own process group: a terminal's Ctrl-C or `timeout` reaches the runner alone, which passes it on once
         self.proc = subprocess.Popen(self.cmd, cwd=self.folder, env=child_env(), stdout=self.stdout,
                                      stderr=self.stderr, stdin=subprocess.DEVNULL, preexec_fn=die_with_parent,
@@ -219,22 +432,26 @@ class Attempt:
         self.stderr.close()
         wall = time.time() - self.t0
         self.record.update(rc=rc, end=time.strftime(TIME_FORMAT, time.gmtime()), wall_s=round(wall, 1))
+        lines = tail(self.folder / "stderr.log")
+        refused = refusal_line(lines) if rc == 2 and self.resumed and not self.stopping else None
+        if refused:  # the next attempt starts from scratch (prepare), and says why
+            self.record["checkpoint_refused"] = refused
         write_json(self.folder / "attempts.json", self.attempts)
         if self.stopping or rc in STOPPED:  # by the runner, or from outside: resumable, not failed
             self.release()
             return "interrupted"
-        lines = tail(self.folder / "stderr.log")
         if rc == 2 and self.resumed and any("the run is finished" in line for line in lines):
             rc = 0  # the runner died after the script's last checkpoint and before result.json: it did finish
         if rc in (0, DIVERGED):
             result = {"grid": self.job["grid"], "variant": self.job["variant"], "env": self.job["env"],
                       "seed": self.job["seed"], "script": self.job["script"], "argv": self.job["argv"],
-                      "command": " ".join(shown_cmd(self.cmd)), "commands": [a["cmd"] for a in self.attempts],
-                      "rc": rc, "diverged": rc == DIVERGED, "resumed": any(a["resumed"] for a in self.attempts),
-                      "start": made_attempts(self.attempts)[0]["start"], "end": self.record["end"],
+                      "command": " ".join(shown_cmd(self.cmd)), "commands": [a.get("cmd") for a in self.attempts],
+                      "rc": rc, "diverged": rc == DIVERGED, "resumed": any(a.get("resumed") for a in self.attempts),
+                      "start": made_attempts(self.attempts)[0].get("start"), "end": self.record["end"],
                       "wall_s": run_wall_s(self.attempts),
                       "wall_s_last_attempt": round(wall, 1), "commit": self.record["commit"],
-                      "script_blob": self.record["script_blob"], "machine": self.record["machine"],
+                      "script_blob": self.record["script_blob"],
+                      "module_blobs": self.record.get("module_blobs", {}), "machine": self.record["machine"],
                       "python": self.record["python"], "torch": self.record["torch"], "attempts": self.attempts}
             (self.folder / "failed.json").unlink(missing_ok=True)
             if rc == DIVERGED:
@@ -288,6 +505,8 @@ def run_in_use(folder):
     """The pid held in the lock of a run folder inside the job folder, if a live process holds that lock (the
     training scripts hold runs/<run>/.lock for their lifetime), else None."""
     for path in sorted(Path(folder).glob("runs/*/.lock")):
+        if not path.is_file():  # check_records refuses a folder or a link there
+            continue
         with open(path) as f:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -501,7 +720,9 @@ class SweepJob:
             rc = attempt.terminate(grace_s=600) if attempt.proc.returncode is None else attempt.proc.returncode
             if attempt.finish(rc if rc is not None else -15) == "failed":  # it had failed just before the signal
                 self.failed = failure_line(job, rc)
-        if self.failed:  # not requeued: the job ends with the failure (the next invocation starts the run afresh)
+        # a failed run is not requeued: the job ends with the failure (the next invocation resumes the run from its
+        # checkpoint, or starts it afresh when it has none or the script refused it)
+        if self.failed:
             raise RuntimeError(self.failed)
         return submitit.helpers.DelayedSubmission(self, job)
 
@@ -640,8 +861,10 @@ def commit_run(args, job):
     tracked = set(git("ls-files", "--", os.path.relpath(Path(args.raw_dir).resolve(), ROOT)).stdout.splitlines())
     others = [f.parent for f in sorted(Path(args.raw_dir).glob("*/*/*/seed*/result.json"))
               if f.parent.resolve() != folder.resolve() and os.path.relpath(f.resolve(), ROOT) not in tracked]
+    # and seed 1's policy, where the run saved one (--save-model: about 1 MB, for `enjoy.py` on a fresh clone)
     files = [f for d in (folder, *others)
-             for f in (d / "result.json", d / "attempts.json", *sorted(d.glob("runs/*/events.out.tfevents.*")))]
+             for f in (d / "result.json", d / "attempts.json", *sorted(d.glob("runs/*/events.out.tfevents.*")),
+                       *(sorted(d.glob("runs/*/model.pt")) if d.name == "seed1" else ()))]
     out = Path(args.out_md)
     files += [out, *sorted(out.parent.glob(f"{out.stem}_*.png"))]
     paths = [os.path.relpath(f.resolve(), ROOT) for f in files if f.exists()]

@@ -15,9 +15,7 @@ its PPO: `--from-snapshots <that folder>` makes the datasets from it without tra
 Usage: python datasets/collect.py --env-id Hopper-v4 --total-timesteps 1000000
 """
 
-import contextlib
 import glob
-import io
 import json
 import math
 import os
@@ -34,8 +32,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.optim as optim
-import tyro
 from torch.distributions.normal import Normal
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # runkit.py: the repository's top
+from runkit import fail, parse_flags  # noqa: E402  (the one-line errors every script shares)
 
 
 @dataclass
@@ -235,33 +235,6 @@ def pick_snapshots(returns, targets):
     """Indices of the snapshots whose return is closest to each target, then the index of the best one."""
     returns = np.asarray(returns)
     return [int(np.argmin(np.abs(returns - t))) for t in targets] + [int(np.argmax(returns))]
-
-
-def fail(msg):
-    """The one-line bad-input exit: `collect.py: error: <what>` on stderr, exit code 2."""
-    print(f"collect.py: error: {msg}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-def parse_flags(cls, **kwargs):
-    """tyro.cli, with a flag it cannot parse as one line and exit 2 like all bad input (tyro would draw a box)."""
-    if any(a in ("-h", "--help") for a in sys.argv[1:]):
-        return tyro.cli(cls, **kwargs)
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(captured):
-            flags = tyro.cli(cls, **kwargs)
-    except SystemExit as e:
-        if not e.code:
-            raise
-        rows = [line.strip(" │╭╮╰╯─|+") for line in captured.getvalue().splitlines()]  # a box, or its ASCII form
-        rule = [not row.strip("-") for row in rows]  # empty, or the box's ASCII rule
-        text = [i for i, r in enumerate(rule) if not r]  # title, message lines (wrapped), helptext lines
-        start = text[1] if len(text) > 1 else len(rows)
-        end = next((i for i in range(start, len(rows)) if rule[i]), len(rows))  # the message ends at a rule
-        fail(f"{' '.join(rows[start:end]) or 'cannot parse the command line'} (see --help)")
-    sys.stderr.write(captured.getvalue())
-    return flags
 
 
 NOTED = set()

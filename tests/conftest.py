@@ -54,3 +54,25 @@ def only_run_dir(cwd):
     runs = sorted((Path(cwd) / "runs").iterdir())
     assert len(runs) == 1, runs
     return runs[0]
+
+
+def saved_model(cwd):
+    """The model.pt (--save-model) of the single run under cwd/runs/."""
+    return torch.load(only_run_dir(cwd) / "model.pt", weights_only=True)
+
+
+def assert_same_parameters(a, b):
+    """Two SAC-family model.pt files hold the same actor and critics, bit for bit."""
+    for net in ("actor", "qf1", "qf2"):
+        for key in a[net]:
+            assert torch.equal(a[net][key], b[net][key]), f"{net}.{key} differs"
+
+
+def exits_2_with_one_line(capsys, call, script, message):
+    """call() is bad input: exit code 2 and one line `<script>: error: ...` on stderr that contains message."""
+    with pytest.raises(SystemExit) as stopped:
+        call()
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2, err
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], err

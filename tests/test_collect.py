@@ -16,6 +16,14 @@ spec = importlib.util.spec_from_file_location("collect", ROOT / "datasets" / "co
 collect = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(collect)
 
+import runkit  # noqa: E402  (collect.py has put the repository's top on sys.path)
+
+
+@pytest.fixture(autouse=True)
+def named_collect(monkeypatch):
+    """Messages name collect.py, as its parse_flags makes them do when it runs (here its checks run alone)."""
+    monkeypatch.setattr(runkit, "PROG", "collect.py")
+
 GAMMA = 0.9
 
 

@@ -1,18 +1,16 @@
 """The DQN family: gradient masking, lam = 0 equivalence, determinism, episode boundaries, the environments,
-end-to-end runs, learning, bad input. The gradient tests import the scripts' own loss functions."""
+end-to-end runs, learning, bad input. The gradient tests import the scripts' own loss functions; what runkit.py
+does for every script (signals, divergence, checkpoints, the run folder) is tested in test_runkit.py."""
 
 import os
 import runpy
-import signal
-import subprocess
 import sys
-import time
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, default_signals, only_run_dir, read_scalars
+from conftest import ROOT, only_run_dir, read_scalars
 
 import dqn
 import dqn_doubel
@@ -318,34 +316,6 @@ def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, mes
     assert not (tmp_path / "runs").exists()  # stopped before any work
 
 
-@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGUSR2])
-@pytest.mark.slow
-def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
-    """Ctrl-C, a kill or SLURM's time-limit warning in the middle of a long run: the events written so far are all
-    on disk, and the checkpoint is written even when SIGTERM / SIGUSR2 keeps coming (a scheduler or a process group
-    signals every process, and a runner passes the stop on)."""
-    proc = subprocess.Popen([sys.executable, str(ROOT / "dqn_doubel.py"), "--env-id", "CartPole-v1", "--threads", "1",
-                             "--total-timesteps", "1000000", "--learning-starts", "100", "--batch-size", "32",
-                             "--log-every", "50", "--eval-every", "0", "--buffer-size", "10000"], cwd=tmp_path,
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=default_signals)
-    for line in proc.stdout:  # the console prints every 5 * log_every steps
-        if line.startswith("step=500 "):
-            break
-    proc.send_signal(how)
-    while how != signal.SIGINT and proc.poll() is None:  # repeats while it saves (before: the first repeat exited)
-        time.sleep(0.005)
-        proc.send_signal(how)
-    proc.wait(timeout=60)
-    assert proc.returncode == 128 + how  # 130 for SIGINT, 143 for SIGTERM, 140 for SIGUSR2, after saving
-    scalars = read_scalars(only_run_dir(tmp_path))
-    steps = [s for s, _ in scalars["losses/doubel_loss"]]
-    assert steps[:9] == list(range(100, 501, 50))
-    ckpt = torch.load(only_run_dir(tmp_path) / "checkpoint.pt", weights_only=True)  # written on the signal
-    assert ckpt["loop"]["global_step"] >= 500 and steps[-1] <= ckpt["loop"]["global_step"]
-    assert len(ckpt["replay_buffer"]["rewards"]) == min(ckpt["loop"]["global_step"], 10000)
-
-
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_doubel.py"])
 @pytest.mark.slow
 def test_log_every_does_not_change_training(run_script, tmp_path, script):
@@ -391,13 +361,6 @@ def test_guards_exit_2_with_one_line(capsys, module, flags, message):
     script = os.path.basename(module.__file__)
     assert stopped.value.code == 2 and len(err.splitlines()) == 1, err
     assert err.startswith(f"{script}: error: ") and message in err, err
-
-
-def test_a_buffer_that_cannot_fit_is_refused_before_it_is_allocated(run_script, tmp_path):
-    result = run_script("dqn_doubel.py", "--env-id", "CartPole-v1", "--buffer-size", 10**13, timeout=120)
-    assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
-    assert result.stderr.startswith("dqn_doubel.py: error: the replay buffer needs")
-    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.parametrize("module", [dqn, dqn_doubel])

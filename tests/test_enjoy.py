@@ -151,6 +151,8 @@ def bad_files(models, tmp_path):
         "no script or args": ({k: v for k, v in model.items() if k not in ("script", "args")}, (), "'script'"),
         "unknown script": (dict(model, script="ppo.py"), (), "ppo.py"),
         "no actor": ({k: v for k, v in model.items() if k != "actor"}, (), "'actor'"),
+        "actor missing a tensor": (dict(model, actor={k: v for k, v in model["actor"].items() if k != "mean.bias"}),
+                                   (), "missing mean.bias"),  # not "give the environment it was trained on"
         "nan weights": (dict(model, actor={k: v * float("nan") for k, v in model["actor"].items()}), (), "NaN"),
         "unknown env": (dict(model, args=dict(model["args"], env_id="NoSuchEnv-v0")), (), "NoSuchEnv-v0"),
         "env cannot be made": (dict(model, args=dict(model["args"], env_id="EnjoyBroken-v0")), (), "cannot make"),
@@ -179,7 +181,7 @@ def bad_files(models, tmp_path):
 
 
 BAD = ["missing", "directory", "truncated", "text", "pickled object", "tensor", "no script or args", "unknown script",
-       "no actor", "nan weights", "unknown env", "env cannot be made", "env of other spaces",
+       "no actor", "actor missing a tensor", "nan weights", "unknown env", "env cannot be made", "env of other spaces",
        "discrete env for the actor", "zero episodes", "negative episodes", "negative seed", "seed beyond NumPy's",
        "threads beyond a C int", "video dir under a file"]
 

@@ -9,6 +9,13 @@ import torch
 from conftest import ROOT, only_run_dir, read_scalars
 
 import fqe_offline as fo
+import runkit
+
+
+@pytest.fixture(autouse=True)
+def named_fqe_offline(monkeypatch):
+    """Messages name fqe_offline.py, as its parse_flags makes them do when it runs (here its checks run alone)."""
+    monkeypatch.setattr(runkit, "PROG", "fqe_offline.py")
 
 TINY = ROOT / "datasets" / "tiny_chain.npz"
 JSON_KEYS = {
@@ -444,3 +451,19 @@ def test_sigterm_keeps_the_log(tmp_path):
     acc = EventAccumulator(str(only_run_dir(tmp_path)))
     acc.Reload()
     assert "hyperparameters/text_summary" in acc.Tags()["tensors"]
+
+
+def test_an_output_that_cannot_be_written_is_exit_4_and_one_line(tmp_path):
+    """A file-size limit (a full disk, as the writes see it) that the events file or the summary outgrows: exit 4,
+    one line naming what could not be written, no traceback; the finished summary, if it was the JSON that failed, is
+    on stdout."""
+    import subprocess
+    import sys
+
+    cmd = (f"ulimit -f 4; exec {sys.executable} {ROOT / 'fqe_offline.py'} --dataset {TINY} --num-steps 300 "
+           f"--eval-every 1 --no-cuda --out-json {tmp_path / 'x.json'}")
+    p = subprocess.run(["bash", "-c", cmd], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 4 and len(p.stderr.splitlines()) == 1, p.stderr
+    assert p.stderr.startswith("fqe_offline.py: error: cannot write ") and "Traceback" not in p.stderr, p.stderr
+    if "x.json" in p.stderr:
+        assert json.loads(p.stdout.splitlines()[-1])["final_true_error"] >= 0

@@ -1,20 +1,16 @@
 """The SAC family: gradient masking, equivalences, determinism, episode boundaries, end-to-end runs, learning,
-bad input. The gradient tests import the scripts' own loss functions."""
+bad input. The gradient tests import the scripts' own loss functions; what runkit.py does for every script
+(signals, divergence, checkpoints, the run folder) is tested in test_runkit.py."""
 
-import importlib.util
 import os
 import runpy
-import signal
-import subprocess
 import sys
-import time
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, default_signals, only_run_dir, read_scalars
-from gymnasium.envs.classic_control.pendulum import PendulumEnv
+from conftest import ROOT, assert_same_parameters, exits_2_with_one_line, only_run_dir, read_scalars, saved_model
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
 
@@ -123,16 +119,6 @@ def test_bias_correction_reaches_hidden_layers_only_and_g_learns_from_its_own_lo
 # Whole runs
 
 FAST = ["--env-id", "Hopper-v4", "--threads", "1", "--save-model", "--eval-episodes", "1"]
-
-
-def saved_model(cwd):
-    return torch.load(only_run_dir(cwd) / "model.pt", weights_only=True)
-
-
-def assert_same_parameters(a, b):
-    for net in ("actor", "qf1", "qf2"):
-        for key in a[net]:
-            assert torch.equal(a[net][key], b[net][key]), f"{net}.{key} differs"
 
 
 @pytest.mark.slow
@@ -354,57 +340,6 @@ def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, mes
     assert not (tmp_path / "runs").exists()  # stopped before any work
 
 
-@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGUSR2])
-@pytest.mark.slow
-def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how):
-    """Ctrl-C, a kill or SLURM's time-limit warning in the middle of a long run: the events written so far are all
-    on disk, and the checkpoint is written even when SIGTERM / SIGUSR2 keeps coming (a scheduler or a process group
-    signals every process, and a runner passes the stop on)."""
-    proc = subprocess.Popen([sys.executable, str(ROOT / "sac.py"), "--env-id", "Pendulum-v1", "--threads", "1",
-                             "--total-timesteps", "1000000", "--learning-starts", "100", "--log-every", "50",
-                             "--eval-every", "0", "--save-model"], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
-                            preexec_fn=default_signals)
-    for line in proc.stdout:  # the console prints every 5 * log_every steps
-        if line.startswith("step=500 "):
-            break
-    proc.send_signal(how)
-    while how != signal.SIGINT and proc.poll() is None:  # repeats while it saves (before: the first repeat exited)
-        time.sleep(0.005)
-        proc.send_signal(how)
-    proc.wait(timeout=60)
-    assert proc.returncode == 128 + how  # 130 for SIGINT, 143 for SIGTERM, 140 for SIGUSR2, after saving
-    scalars = read_scalars(only_run_dir(tmp_path))
-    steps = [s for s, _ in scalars["losses/qf_loss"]]
-    assert steps[:9] == list(range(100, 501, 50))
-    ckpt = torch.load(only_run_dir(tmp_path) / "checkpoint.pt", weights_only=True)  # written on the signal
-    assert ckpt["loop"]["global_step"] >= 500 and steps[-1] <= ckpt["loop"]["global_step"]
-    model = torch.load(only_run_dir(tmp_path) / "model.pt", weights_only=True)  # --save-model: on the signal too
-    assert set(model) == {"script", "args", "actor", "qf1", "qf2"}
-
-
-@pytest.mark.slow
-def test_a_second_ctrl_c_quits_at_once_unsaved(tmp_path):
-    """The first Ctrl-C is acknowledged at once and the run goes on to save; a second one (here during a long
-    evaluation, before the save) quits at once: exit 130, no checkpoint, and it says so."""
-    proc = subprocess.Popen([sys.executable, str(ROOT / "sac.py"), "--env-id", "Pendulum-v1", "--threads", "1",
-                             "--total-timesteps", "1000000", "--learning-starts", "100", "--log-every", "50",
-                             "--eval-every", "501", "--eval-episodes", "200"], cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
-                            preexec_fn=default_signals)
-    for line in proc.stdout:
-        if line.startswith("step=500 "):
-            break
-    time.sleep(0.5)  # step 501's evaluation: 200 episodes of 200 steps, seconds long
-    proc.send_signal(signal.SIGINT)  # the step, and so the save, waits for the evaluation to end
-    time.sleep(0.3)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert "stopping after this step, saving first" in err and "quit unsaved" in err, err
-    assert not (only_run_dir(tmp_path) / "checkpoint.pt").exists()
-
-
 # ---------------------------------------------------------------------------------------------------------------------
 # Guards: every float flag finite and in range, the seed, the run name, ids that cannot be made (in-process: fast)
 
@@ -427,15 +362,6 @@ GUARDS = [
 ]
 
 
-def exits_2_with_one_line(capsys, call, script, message):
-    with pytest.raises(SystemExit) as stopped:
-        call()
-    err = capsys.readouterr().err
-    assert stopped.value.code == 2, err
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith(f"{script}: error: ") and message in lines[0], err
-
-
 @pytest.mark.parametrize("module", [sac, sac_doubel, sac_doubel_nb])
 @pytest.mark.parametrize("flags,message", GUARDS)
 def test_guards_exit_2_with_one_line(capsys, module, flags, message):
@@ -443,18 +369,6 @@ def test_guards_exit_2_with_one_line(capsys, module, flags, message):
         pytest.skip("not a flag of this script")
     script = os.path.basename(module.__file__)
     exits_2_with_one_line(capsys, lambda: module.check_args(module.Args(**flags)), script, message)
-
-
-def test_memory_and_run_folder_guards(capsys, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    exits_2_with_one_line(capsys, lambda: sac.check_memory(2**62, torch.device("cpu")), "sac.py", "--buffer-size")
-    sac.check_memory(2**20, torch.device("cpu"))  # a MiB fits
-    # runs started in the same second get their own folders, created race-free
-    assert [sac.make_run_dir("same") for _ in range(3)] == ["runs/same", "runs/same_1", "runs/same_2"]
-    (tmp_path / "elsewhere").mkdir()
-    monkeypatch.chdir(tmp_path / "elsewhere")
-    (tmp_path / "elsewhere" / "runs").write_text("a file, not a folder")
-    exits_2_with_one_line(capsys, lambda: sac.make_run_dir("x"), "sac.py", "cannot create the run folder runs/x")
 
 
 @pytest.mark.parametrize("script,args,message", [
@@ -468,151 +382,3 @@ def test_guards_from_the_command_line(run_script, tmp_path, script, args, messag
     assert result.stderr.splitlines() == [line for line in result.stderr.splitlines() if message in line]
     assert len(result.stderr.splitlines()) == 1 and result.stderr.startswith(f"{script}: error:"), result.stderr
     assert not (tmp_path / "runs").exists()
-
-
-def test_a_file_named_runs_is_refused_before_any_work(run_script, tmp_path):
-    (tmp_path / "runs").write_text("not a folder")
-    result = run_script("sac.py", "--env-id", "Pendulum-v1", "--total-timesteps", 100, timeout=120)
-    assert result.returncode == 2 and result.stderr.startswith("sac.py: error: cannot create the run folder runs/")
-    assert len(result.stderr.splitlines()) == 1, result.stderr
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Divergence and throughput, on an environment that watches its actions and keeps a fake clock
-
-
-class WatchedPendulum(PendulumEnv):
-    """Pendulum that counts non-finite actions it receives; each step advances a fake clock (1/1024 s for the first
-    FAST_STEPS steps, then 1/128 s: exact in binary), which the tests install as time.time."""
-
-    nonfinite_actions, steps, clock, FAST_STEPS = 0, 0, 2.0**20, 300
-
-    def step(self, action):
-        WatchedPendulum.nonfinite_actions += not np.all(np.isfinite(action))
-        WatchedPendulum.steps += 1
-        WatchedPendulum.clock += 2.0**-10 if WatchedPendulum.steps <= self.FAST_STEPS else 2.0**-7
-        return super().step(action)
-
-
-gym.register("WatchedPendulum-v0", entry_point=WatchedPendulum, max_episode_steps=200)
-
-
-def run_in_process(script, monkeypatch, *args):
-    monkeypatch.setattr(sys, "argv", [script, "--env-id", "WatchedPendulum-v0", "--threads", "1", *map(str, args)])
-    WatchedPendulum.nonfinite_actions, WatchedPendulum.steps = 0, 0
-    return runpy.run_path(str(ROOT / script), run_name="__main__")
-
-
-def test_divergence_stops_the_run_with_code_3_and_keeps_logs_and_checkpoint(tmp_path, monkeypatch, capsys):
-    """A learning rate of 10 diverges within a few dozen updates: the run stops before a NaN action reaches the
-    environment, with one line naming the step, exit code 3, its finite logs and its last good checkpoint."""
-    monkeypatch.chdir(tmp_path)
-    with pytest.raises(SystemExit) as stopped:
-        run_in_process("sac_doubel.py", monkeypatch, "--learning-rate", 10, "--total-timesteps", 2000,
-                       "--learning-starts", 100, "--batch-size", 32, "--log-every", 10, "--eval-every", 0,
-                       "--checkpoint-every", 50, "--save-model")
-    err = capsys.readouterr().err
-    assert stopped.value.code == 3, err
-    assert len(err.splitlines()) == 1 and err.startswith("sac_doubel.py: error: diverged at step "), err
-    step = int(err.split("diverged at step ")[1].split(":")[0])
-    assert 100 < step < 2000 and WatchedPendulum.steps < 2000
-    assert WatchedPendulum.nonfinite_actions == 0
-    run_dir = only_run_dir(tmp_path)
-    scalars = read_scalars(run_dir)
-    assert scalars["losses/qf_loss"] and all(np.isfinite(v) for points in scalars.values() for _, v in points)
-    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)  # the last good one
-    assert 100 <= ckpt["loop"]["global_step"] < step
-    assert all(torch.isfinite(t).all() for net in ("actor", "qf1", "qf2") for t in ckpt[net].values())
-    model = torch.load(run_dir / "model.pt", weights_only=True)
-    assert all(torch.isfinite(t).all() for t in model["actor"].values())
-
-
-def test_sps_is_the_throughput_of_the_last_window(tmp_path, monkeypatch):
-    """300 fast random steps (1024 per second by the fake clock), then slow ones (128 per second): the SPS of a window
-    of slow steps is 128, where the average since the start would still count the fast ones (227 at step 600)."""
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(time, "time", lambda: WatchedPendulum.clock)
-    run_in_process("sac.py", monkeypatch, "--total-timesteps", 600, "--learning-starts", 300, "--batch-size", 16,
-                   "--log-every", 100, "--eval-every", 0, "--checkpoint-every", 0)
-    sps = [v for _, v in read_scalars(only_run_dir(tmp_path))["charts/SPS"]]
-    assert sps == [1024, 1024, 1024, 128, 128, 128], sps
-
-
-# ---------------------------------------------------------------------------------------------------------------------
-# Videos of the evaluation episodes
-
-
-@pytest.mark.slow
-def test_capture_video_records_evaluations_and_does_not_change_training(run_script, tmp_path):
-    """--capture-video: one MP4 per evaluation (its first episode: 200 steps of Pendulum), and the same networks as
-    without it, bit for bit (rendering draws from no generator)."""
-    from moviepy import VideoFileClip
-
-    flags = ["--env-id", "Pendulum-v1", "--threads", 1, "--total-timesteps", 300, "--learning-starts", 200,
-             "--batch-size", 32, "--eval-every", 150, "--eval-episodes", 2, "--save-model", "--checkpoint-every", 0]
-    models = []
-    for video in (False, True):
-        cwd = tmp_path / str(video)
-        cwd.mkdir()
-        result = run_script("sac_doubel.py", *flags, *(["--capture-video"] if video else []), cwd=cwd)
-        assert result.returncode == 0, result.stderr
-        models.append(saved_model(cwd))
-    assert_same_parameters(*models)
-    videos = sorted((only_run_dir(tmp_path / "True") / "videos").glob("*.mp4"))
-    assert [v.name for v in videos] == ["step150-episode-0.mp4", "step300-episode-2.mp4"]
-    for path in videos:
-        with VideoFileClip(str(path)) as clip:
-            frames = list(clip.iter_frames())
-        # RecordVideo keeps 201 frames (the reset's and 200 steps'); moviepy 2.2.1 writes 200 of them (the clip's
-        # duration, 201/30 s, loses the last frame to rounding): measured with ffmpeg's own frame count too
-        assert len(frames) == 200 and frames[0].std() > 0, (path, len(frames))
-    assert not (only_run_dir(tmp_path / "False") / "videos").exists()
-
-
-def test_the_machinery_block_is_identical_in_every_training_script():
-    """Guards, run folder, checkpoint and resume are one block, character for character the same in all six scripts,
-    so that the pair diffs show the idea only."""
-    blocks = set()
-    for script in ("sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py", "dqn.py", "dqn_doubel.py"):
-        text = (ROOT / script).read_text()
-        start, end = text.index("# --- machinery:"), text.index("# --- end of machinery")
-        blocks.add(text[start:end])
-    assert len(blocks) == 1 and "def save_checkpoint" in blocks.pop()
-
-
-PARSED_SCRIPTS = ["sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py", "dqn.py", "dqn_doubel.py",
-                  "fqe_offline.py", "enjoy.py", "datasets/collect.py"]
-
-
-@pytest.mark.parametrize("script", PARSED_SCRIPTS)
-@pytest.mark.parametrize("argv,message", [
-    (["--no-such-flag", "1"], "Unrecognized options: --no-such-flag, 1"),
-    (["--seed", "abc"], "Error parsing --seed"),
-    # a message that tyro wraps inside its box comes back whole (the value is on the box's second line)
-    (["--seed", "1e6"], "invalid literal for int() with base 10: '1e6' (see --help)"),
-    (["--no-such-flag-" + "a" * 30, "1", "--other-" + "b" * 40, "2"], f"--other-{'b' * 40}, 2 (see --help)"),
-])  # fmt: skip
-def test_a_flag_that_cannot_be_parsed_is_one_line(capsys, monkeypatch, script, argv, message):
-    """tyro draws a box for a flag it cannot parse; every script turns it into its one line and exit 2."""
-    name = os.path.basename(script)
-    spec = importlib.util.spec_from_file_location(f"parsed_{name[:-3]}", ROOT / script)
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, module)  # tyro reads the flags' docstrings from the module's source
-    spec.loader.exec_module(module)
-    module = vars(module)
-    positional = ["model.pt"] if script == "enjoy.py" else []
-    monkeypatch.setattr(sys, "argv", [script, *positional, *argv])
-    exits_2_with_one_line(capsys, lambda: module["parse_flags"](module["Args"]), name, message)
-    monkeypatch.setattr(sys, "argv", [script, *positional, "--seed", "3"])
-    assert module["parse_flags"](module["Args"]).seed == 3  # what parses is parsed as tyro parses it
-
-
-def test_enjoy_without_its_path_says_so_in_one_line(capsys, monkeypatch):
-    import enjoy
-
-    monkeypatch.setattr(sys, "argv", ["enjoy.py"])
-    exits_2_with_one_line(capsys, lambda: enjoy.parse_flags(enjoy.Args), "enjoy.py", "PATH a model.pt")
-    monkeypatch.setattr(sys, "argv", ["enjoy.py", "--help"])  # --help is tyro's own, exit 0
-    with pytest.raises(SystemExit) as stopped:
-        enjoy.parse_flags(enjoy.Args)
-    assert stopped.value.code == 0 and "usage: enjoy.py" in capsys.readouterr().out

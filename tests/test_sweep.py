@@ -56,6 +56,8 @@ def results(tmp_path):
     (["--mem-gb", "nan"], "--mem-gb must be a finite number"),
     (["--launcher", "pbs"], "unknown launcher 'pbs'"),
     (["--raw-dir", "{file}/raw", "--dry-run"], "cannot write under {file}/raw"),
+    # a folder that os.access calls writable for root and that cannot be made: before any job, not a traceback
+    (["--grid", "tiny", "--raw-dir", "/proc/sweep-test", "--no-report"], "/proc/sweep-test"),
     (["--variants", "SAC", "PPO", "--dry-run"], "unknown variant(s) ['PPO']"),
     (["--envs", "Hopper-v99", "--dry-run"], "unknown environment(s) ['Hopper-v99']"),
     (["--total-timesteps", "-5", "--dry-run"], "--total-timesteps and --seeds must be >= 0"),
@@ -216,18 +218,225 @@ def test_prepare_resumes_from_checkpoint_only_when_the_script_can(tmp_path):
         (folder / "runs" / "Env__x__1__123").mkdir(parents=True)
         (folder / "runs" / "Env__x__1__123" / "checkpoint.pt").write_bytes(b"x")
         job = {"script": str(script), "argv": ["--env-id", "Env", "--seed", "1"], "folder": str(folder)}
-        cmd, resumed = sweep_runner.prepare(job)
+        cmd, resumed, reason = sweep_runner.prepare(job)
         assert resumed == expect_resume
         if expect_resume:
             assert cmd[1:] == [str(script), "--resume", "runs/Env__x__1__123", "--env-id", "Env", "--seed", "1"]
-            assert (folder / "runs" / "Env__x__1__123" / "checkpoint.pt").exists()
-        else:  # from scratch: the half run is gone
+            assert (folder / "runs" / "Env__x__1__123" / "checkpoint.pt").exists() and reason is None
+        else:  # from scratch: the half run is gone, and the attempt will say why
             assert cmd[1:] == [str(script), "--env-id", "Env", "--seed", "1"] and not (folder / "runs").exists()
-    # a run that failed is redone from scratch, even with a checkpoint
+            assert reason == f"{plain} has no --resume, so its checkpoint cannot be resumed"
+    # a run that failed (a full disk's exit 4, the out-of-memory killer's SIGKILL, any failure) resumes from its
+    # checkpoint: failed.json reports the failure and deletes nothing; so does a resume refused for another reason
+    # than its checkpoint (a flag that contradicts it), and one that found the run finished
     folder = tmp_path / "resumable" / "seed1"
-    (folder / "failed.json").write_text("{}")
-    cmd, resumed = sweep_runner.prepare({"script": str(resumable), "argv": [], "folder": str(folder)})
-    assert not resumed and not (folder / "runs").exists() and not (folder / "failed.json").exists()
+    job = {"script": str(resumable), "argv": [], "folder": str(folder)}
+    for rc, resumed, line in ((4, False, ""), (-9, True, ""), (1, True, "Traceback: checkpoint.pt"),
+                              (2, True, "resumable.py: error: --lam 0.3 contradicts the run being resumed (0.1)"),
+                              (2, True, "resumable.py: error: --resume runs/x: the run is finished (step 9 of 9)")):
+        (folder / "failed.json").write_text(json.dumps({"rc": rc}))
+        (folder / "stderr.log").write_text(line + "\n")
+        (folder / "attempts.json").write_text(json.dumps([{"resumed": resumed, "rc": rc}]))
+        assert sweep_runner.prepare(job)[1:] == (True, None), (rc, line)
+        assert (folder / "runs" / "Env__x__1__123" / "checkpoint.pt").read_bytes() == b"x"
+        assert (folder / "failed.json").exists()
+    # only a resume that the script refused for its checkpoint (exit 2, its line about checkpoint.pt) starts afresh
+    refused = "resumable.py: error: --resume runs/Env__x__1__123: checkpoint.pt cannot be read (truncated or corrupt?)"
+    (folder / "stderr.log").write_text(f"warning: something\n{refused}\n")
+    cmd, resumed, reason = sweep_runner.prepare(job)
+    assert not resumed and reason == f"the script refused the checkpoint: {refused}"
+    assert not (folder / "runs").exists() and not (folder / "failed.json").exists()
+    assert json.loads((folder / "attempts.json").read_text()) == [{"resumed": True, "rc": 2}]  # the journal stays
+
+
+def test_overrides_without_flags_make_one_job_each(tmp_path):
+    """--overrides alone: --flags' empty default is no flag spec to check (it was refused as "got ''")."""
+    p = run_sweep("--grid", "tiny", "--variants", "DQN + DouBel", "--overrides", "lam=0.1", "lam=0.3", "--dry-run",
+                  "--raw-dir", tmp_path / "raw")
+    assert p.returncode == 0, p.stderr
+    jobs = [line for line in p.stdout.splitlines() if line.startswith("todo")]
+    assert len(jobs) == 4 and p.stdout.startswith("# grid custom-300steps: 4 jobs (0 done)"), p.stdout
+    assert [j.endswith(f"--threads 1 --lam {lam}") for j, lam in zip(jobs, ("0.1", "0.3") * 2)] == [True] * 4, jobs
+    assert "/DQN_plus_DouBel__lam_0.3/CartPole-v1/seed2 " in jobs[3] and not (tmp_path / "raw").exists()
+
+
+def odd_record(tmp_path, kind):
+    """A tiny grid job whose folder holds one odd record (kind), and the text its message must hold."""
+    raw = tmp_path / "raw"
+    job = sweep_grids.list_jobs("tiny", sweep_grids.GRIDS["tiny"], raw, (1,))[0]
+    folder = Path(job["folder"])
+    folder.mkdir(parents=True)
+    records = {"result-truncated": ("result.json", '{"machine": "m", "wall_s": 1'),
+               "result-list": ("result.json", "[]"),
+               "result-missing-keys": ("result.json", "{}"),
+               "result-attempts-string": ("result.json", '{"machine": "m", "attempts": "python dqn.py"}'),
+               "attempts-truncated": ("attempts.json", '[{"cmd": ["python", "dqn.py"'),
+               "attempts-not-utf8": ("attempts.json", b"\xff\xfe\x00["),
+               "attempts-dict": ("attempts.json", '{"cmd": ["python", "dqn.py"]}'),
+               "attempts-cmd-string": ("attempts.json", '[{"cmd": "python dqn.py", "rc": 0}]'),
+               "attempts-no-start": ("attempts.json", '[{"resumed": false}]'),
+               "attempts-rc-string": ("attempts.json", '[{"rc": "0"}]')}
+    if kind in records:
+        name, text = records[kind]
+        (folder / name).write_bytes(text if isinstance(text, bytes) else text.encode())
+        return job, folder / name, "remove it"
+    if kind.endswith("-folder"):  # a folder where the runner reads or writes a file
+        path = {"result-folder": folder / "result.json", "attempts-folder": folder / "attempts.json",
+                "failed-folder": folder / "failed.json", "lock-folder": folder.parent / ".seed1.lock",
+                "tmp-folder": folder / "attempts.json.tmp", "run-lock-folder": folder / "runs" / "r" / ".lock"}[kind]
+        path.mkdir(parents=True)
+        return job, path, "remove it"
+    if kind in ("stdout-link", "lock-link"):
+        path = folder / "stdout.log" if kind == "stdout-link" else folder.parent / ".seed1.lock"
+        os.symlink(tmp_path / "victim", path)
+        return job, path, "is a link"
+    if kind == "raw-dir-under-a-file":  # the grid's folder is a file: no job folder can be made
+        folder.rmdir()
+        folder.parent.rmdir()
+        folder.parent.parent.rmdir()
+        (raw / "tiny").rmdir()
+        (raw / "tiny").write_text("a file")
+        return job, raw / "tiny", "pass another --raw-dir"
+    assert kind == "raw-dir-not-writable"
+    return job, folder.parent, "make it writable or pass another --raw-dir"
+
+
+@pytest.mark.parametrize("kind", [
+    "result-truncated", "result-list", "result-missing-keys", "result-attempts-string", "attempts-truncated",
+    "attempts-not-utf8", "attempts-dict", "attempts-cmd-string", "attempts-no-start", "attempts-rc-string",
+    "result-folder", "attempts-folder", "failed-folder", "lock-folder", "tmp-folder", "run-lock-folder",
+    "stdout-link", "lock-link", "raw-dir-under-a-file", "raw-dir-not-writable"])  # fmt: skip
+def test_an_odd_record_or_job_folder_is_one_line_before_anything_is_written(tmp_path, kind, monkeypatch, capsys):
+    """What the runner and the report read (result.json, attempts.json) and write (the folder, its lock, the logs,
+    the records' temporary files), checked for every job before any starts: one line naming the file and what to
+    do, exit 2, and nothing written (the victim of a planted link untouched)."""
+    (tmp_path / "victim").write_text("precious")
+    job, path, remedy = odd_record(tmp_path, kind)
+    if kind == "raw-dir-not-writable":  # this test may run as root, whom os.access lets write anywhere
+        access = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode: Path(p) != path and access(p, mode))
+    before = sorted((str(f), f.is_dir() or f.read_bytes()) for f in tmp_path.rglob("*"))
+    with pytest.raises(SystemExit) as stopped:
+        sweep_runner.check_records([job])
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and len(err.splitlines()) == 1 and ": error: " in err, err
+    assert str(path) in err and remedy in err, err
+    assert sorted((str(f), f.is_dir() or f.read_bytes()) for f in tmp_path.rglob("*")) == before
+
+
+def test_the_runner_refuses_a_corrupt_record_before_any_job_starts(tmp_path):
+    p = run_sweep(*tiny_args(tmp_path, "--dry-run"))
+    first = next(line for line in p.stdout.splitlines() if line.startswith("todo")).split(" && ")[0][len("todo  cd "):]
+    Path(first).mkdir(parents=True)
+    (Path(first) / "result.json").write_text('{"grid": "tiny", "machine": ')  # a copy cut short
+    p = run_sweep(*tiny_args(tmp_path))
+    assert p.returncode == 2 and p.stdout == "", p.stdout + p.stderr
+    assert p.stderr == (f"sweep.py: error: {first}/result.json is not JSON (truncated or corrupt? JSONDecodeError): "
+                        "fix it, or remove it and the job runs again\n")
+    assert [f.name for f in (tmp_path / "raw").rglob("*") if f.is_file()] == ["result.json"]
+    assert not (tmp_path / "report.md").exists()
+
+
+def test_the_runner_never_writes_through_a_link_planted_at_its_files(tmp_path, capsys):
+    """write_json's temporary file, the logs and the job's lock are made anew or opened without following a link: a
+    link planted there (by a hostile user, or a copy that kept links) never has its target overwritten."""
+    victim = tmp_path / "victim"
+    victim.write_text("precious")
+    target = tmp_path / "attempts.json"
+    os.symlink(victim, str(target) + ".tmp")
+    sweep_runner.write_json(target, [{"rc": 0}])
+    assert victim.read_text() == "precious" and json.loads(target.read_text()) == [{"rc": 0}]
+    assert not os.path.lexists(str(target) + ".tmp") and not target.is_symlink()
+    Path(str(target) + ".tmp").write_text("left by a killed runner")  # a plain file there is replaced too
+    sweep_runner.write_json(target, [])
+    assert json.loads(target.read_text()) == [] and not os.path.lexists(str(target) + ".tmp")
+    os.symlink(victim, tmp_path / "stderr.log")
+    with pytest.raises(OSError):
+        sweep_runner.open_log(tmp_path / "stderr.log")
+    folder, job = fake_job(tmp_path)  # the job's lock, a link: the job is not started
+    folder.mkdir(parents=True)
+    os.symlink(victim, folder.parent / ".seed1.lock")
+    assert not sweep_runner.Attempt(job).start() and "skips V E seed 1: cannot open its lock" in capsys.readouterr().out
+    os.unlink(folder.parent / ".seed1.lock")
+    (folder / "runs" / "r").mkdir(parents=True)  # a run to resume (from scratch, the folder would be wiped first)
+    (folder / "runs" / "r" / "checkpoint.pt").write_text("state")
+    os.symlink(victim, folder / "stdout.log")  # the stdout log, a link: not started, nothing recorded
+    assert not sweep_runner.Attempt(job).start() and "cannot open" in capsys.readouterr().out
+    assert victim.read_text() == "precious" and not (folder / "attempts.json").exists()
+
+
+REFUSING_SCRIPT = """
+import os, sys
+if "--help" in sys.argv:
+    print("--resume PATH   continue the run in PATH from its checkpoint.pt")
+elif "--resume" in sys.argv:
+    print(f"refuses.py: error: --resume {sys.argv[sys.argv.index('--resume') + 1]}: checkpoint.pt is not a checkpoint "
+          "refuses.py can resume: its loop is not what this script writes", file=sys.stderr)
+    sys.exit(2)
+else:
+    os.makedirs("runs/r2", exist_ok=True)
+"""
+
+
+def test_a_refused_checkpoint_starts_afresh_and_the_attempt_says_why(tmp_path, capsys):
+    """The script refuses the checkpoint it was asked to resume (exit 2, its line about checkpoint.pt): that attempt
+    records the line, and the next one starts from scratch, with the reason in attempts.json and said once."""
+    script = tmp_path / "refuses.py"
+    script.write_text(REFUSING_SCRIPT)
+    folder = tmp_path / "raw" / "seed1"
+    (folder / "runs" / "r").mkdir(parents=True)
+    (folder / "runs" / "r" / "checkpoint.pt").write_text("from an older version")
+    (folder / "attempts.json").write_text(json.dumps([{"resumed": False, "rc": 4}]))  # a full disk, say
+    job = {"grid": "g", "variant": "V", "env": "E", "seed": 1, "script": str(script), "argv": ["--seed", "1"],
+           "folder": str(folder)}
+    attempt = sweep_runner.Attempt(job)
+    assert attempt.start() and attempt.resumed
+    assert attempt.finish(attempt.proc.wait()) == "failed"
+    line = "refuses.py: error: --resume runs/r: checkpoint.pt is not a checkpoint refuses.py can resume: its loop"
+    assert attempt.record["checkpoint_refused"].startswith(line)
+    assert (folder / "runs" / "r" / "checkpoint.pt").exists()  # kept until the next attempt decides
+    capsys.readouterr()
+    attempt = sweep_runner.Attempt(job)
+    assert attempt.start() and not attempt.resumed
+    assert attempt.finish(attempt.proc.wait()) == "done"
+    out = capsys.readouterr().out
+    assert out.count("V E seed 1 starts from scratch: the script refused the checkpoint: " + line) == 1, out
+    attempts = json.loads((folder / "attempts.json").read_text())
+    assert [(a["resumed"], a["rc"]) for a in attempts] == [(False, 4), (True, 2), (False, 0)]
+    assert attempts[2]["scratch_reason"].startswith(f"the script refused the checkpoint: {line}")
+    assert "scratch_reason" not in attempts[1] and not (folder / "runs" / "r").exists()
+    assert json.loads((folder / "result.json").read_text())["attempts"] == attempts
+
+
+@pytest.mark.slow
+def test_a_real_checkpoint_survives_a_failure_and_only_its_refusal_restarts_the_run(tmp_path):
+    """dqn.py's own checkpoint: an attempt that failed (exit 4, a full disk) leaves it, and the next attempt resumes
+    it; truncated, dqn.py refuses it (runkit's line), and only then does the next attempt start afresh."""
+    job = sweep_grids.list_jobs("tiny", sweep_grids.GRIDS["tiny"], tmp_path / "raw", (1,))[0]
+    folder = Path(job["folder"])
+    folder.mkdir(parents=True)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, str(ROOT / "dqn.py"), *job["argv"], "--checkpoint-every", "100"], cwd=folder,
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    (ckpt,) = folder.glob("runs/*/checkpoint.pt")  # the job's own command, as a runner killed at its end leaves it
+    saved = ckpt.read_bytes()
+    (folder / "attempts.json").write_text(json.dumps([{"cmd": ["python", "dqn.py", *job["argv"]], "resumed": False,
+                                                       "rc": 4, "start": "2026-01-01 00:00:00 UTC"}]))
+    (folder / "failed.json").write_text(json.dumps({"rc": 4, "stderr_tail": ["No space left on device"]}))
+    sweep_runner.check_records([job])
+    cmd, resumed, reason = sweep_runner.prepare(job)
+    assert resumed and reason is None and cmd[2:4] == ["--resume", str(ckpt.parent.relative_to(folder))]
+    assert ckpt.read_bytes() == saved and (folder / "failed.json").exists()
+    ckpt.write_bytes(saved[: len(saved) // 2])  # cut short
+    attempt = sweep_runner.Attempt(job)
+    assert attempt.start() and attempt.resumed
+    assert attempt.finish(attempt.proc.wait()) == "failed", (folder / "stderr.log").read_text()
+    line = attempt.record["checkpoint_refused"]
+    assert line.startswith(f"dqn.py: error: --resume {ckpt.parent.relative_to(folder)}: checkpoint.pt cannot be read")
+    cmd, resumed, reason = sweep_runner.prepare(job)
+    assert not resumed and reason == f"the script refused the checkpoint: {line}" and "--resume" not in cmd
+    assert not (folder / "runs").exists() and len(json.loads((folder / "attempts.json").read_text())) == 2
 
 
 @pytest.mark.slow
@@ -271,6 +480,11 @@ def test_killed_mid_grid_resumes_without_redoing_a_finished_run(tmp_path):
     assert result["command"] == " ".join(result["attempts"][1]["cmd"])  # the command that finished the run
     for key in ("commit", "machine", "wall_s", "start", "end", "script_blob"):
         assert result[key], key
+    # what ran is the script and the run module it imports, each by its git blob, in every attempt and the result
+    runkit_blob = subprocess.run(["git", "hash-object", str(ROOT / "runkit.py")], capture_output=True,
+                                 text=True).stdout.strip()
+    assert result["module_blobs"] == {"runkit.py": runkit_blob} == result["attempts"][0]["module_blobs"]
+    assert f"+ runkit.py `{runkit_blob[:7]}`" in (tmp_path / "report.md").read_text()
     # the report, written after each run by a child (the sweep.py on disk), names the runner's command and both runs
     report = (tmp_path / "report.md").read_text()
     assert f"- command: `python benchmarks/sweep.py --grid tiny --raw-dir {tmp_path / 'raw'} " in report
@@ -318,7 +532,7 @@ def test_a_script_stopped_by_a_signal_is_interrupted_not_failed_and_resumes(tmp_
     assert json.loads((folder / "attempts.json").read_text())[0]["rc"] == 128 + signal.SIGTERM, out.read_text()
     assert not (folder / "failed.json").exists() and not (folder / "result.json").exists()
     assert list(folder.glob("runs/*/checkpoint.pt")), out.read_text()  # written on the first signal
-    cmd, resumed = sweep_runner.prepare(job)
+    cmd, resumed, _ = sweep_runner.prepare(job)
     assert resumed and "--resume" in cmd
 
 
@@ -484,6 +698,27 @@ def test_each_fifth_of_the_budget_says_how_many_runs_once():
             for line in lines if line.startswith("| ") and not line.startswith("| variant")}
     assert rows == {"A": ["10 (n=1)", "20 (n=1)"], "B": ["10 ± 0 (n=2)", "20 ± 0 (n=2)"], "C": ["-", "-"]}, lines
 
+
+
+def test_three_readings_of_the_return_and_their_welch_intervals():
+    """Each 500K page reads a run three ways (final evaluation, training episodes of the last 50K steps, mean of
+    all evaluations), and each pair's difference under each with its Welch interval: here B's runs are A's + 100
+    under every reading, with equal spreads, so each difference is 100 and its interval symmetric around it."""
+    def run(shift, noise):
+        return (None, None, {"eval/episodic_return": [(250_000, 0.0 + shift), (500_000, 1000.0 + shift + noise)],
+                             "charts/episodic_return": [(440_000, 5000.0), (460_000, 600.0 + shift + noise),
+                                                        (490_000, 800.0 + shift + noise)]})
+    runs = {("E", "A"): [run(0, n) for n in (0, 10, 30)], ("E", "B"): [run(100, n) for n in (0, 10, 30)]}
+    assert sweep_report.training_return(run(0, 0)[2], 500_000) == 700.0  # the 440K episode is outside the window
+    assert sweep_report.eval_mean(run(0, 0)[2]) == 500.0
+    lines = sweep_report.readings_lines("E", ["A", "B"], runs, 500_000, [("B", "A")])
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")[1:]]
+            for line in lines if line.startswith("| ") and not line.startswith("| variant")}
+    assert [c.split(" ± ")[0] for c in rows["A"]] == ["1013", "713", "507"], rows
+    assert [c.split(" ± ")[0] for c in rows["B"]] == ["1113", "813", "607"], rows
+    diff = next(line for line in lines if line.startswith("- B − A: "))
+    for name in ("final evaluation 100 [", "training episodes, last 50K steps 100 [", "mean of all evaluations 100 ["):
+        assert name in diff, diff
 
 
 def test_a_dip_is_a_second_half_evaluation_below_half_the_best_before_it():
@@ -754,16 +989,22 @@ def test_a_script_that_failed_just_before_a_stop_is_failed_and_its_job_not_reque
 
 
 def test_a_script_killed_by_sigkill_from_outside_is_a_failure(tmp_path):
-    """SIGKILL from outside the runner is the out-of-memory killer: resuming would meet it again, so the run fails
-    (failed.json, the next invocation starts afresh) and the runner says what it may be."""
+    """SIGKILL from outside the runner is the out-of-memory killer: the run fails (failed.json, the runner's exit
+    code 1), and the next invocation resumes it from its last periodic checkpoint: hours of steps are not thrown
+    away."""
     folder, job = fake_job(tmp_path)
     attempt = sweep_runner.Attempt(job)
     assert attempt.start()
     deadline = time.time() + 60
     while not (folder / "started").exists() and time.time() < deadline:
         time.sleep(0.05)
+    (folder / "runs" / "r" / "checkpoint.pt").write_text("state")  # the last periodic checkpoint before the kill
     os.kill(attempt.proc.pid, signal.SIGKILL)
     assert attempt.finish(attempt.proc.wait()) == "failed" and (folder / "failed.json").exists()
+    assert json.loads((folder / "attempts.json").read_text())[0]["rc"] == -signal.SIGKILL
+    cmd, resumed, reason = sweep_runner.prepare(job)
+    assert resumed and cmd[2:4] == ["--resume", "runs/r"] and reason is None
+    assert (folder / "runs" / "r" / "checkpoint.pt").read_text() == "state"
 
 
 def test_an_attempt_whose_runner_was_killed_is_closed_with_its_last_write(tmp_path):
