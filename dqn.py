@@ -14,13 +14,14 @@ import random
 from dataclasses import dataclass
 from typing import NamedTuple
 
+# before torch: a Ctrl-C while it loads is one line, not a traceback
+from runkit import Run, RunArgs, check_common, check_memory, fail, open_env
+
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-from runkit import Run, RunArgs, check_common, check_memory, fail, open_env
 
 
 @dataclass

@@ -17,13 +17,14 @@ import warnings
 from dataclasses import dataclass
 from typing import Annotated
 
+# before torch: a Ctrl-C while it loads is one line, not a traceback
+from runkit import fail, parse_flags
+
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import tyro
-
-from runkit import fail, parse_flags
 
 SAC_SCRIPTS = ("sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py")  # the actor is "actor"
 DQN_SCRIPTS = ("dqn.py", "dqn_doubel.py")  # the Q-network is "q_network"

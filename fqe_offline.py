@@ -22,13 +22,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+# before torch: a Ctrl-C while it loads is one line, not a traceback
+from runkit import fail, parse_flags, quiet_write_errors
+
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.tensorboard import SummaryWriter
-
-from runkit import fail, parse_flags, quiet_write_errors
 
 
 @dataclass

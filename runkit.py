@@ -26,6 +26,20 @@ import warnings
 from dataclasses import dataclass, fields
 from traceback import extract_tb
 
+PROG = os.path.basename(sys.argv[0])  # the script named in every message; parse_flags sets it from the flags' class
+
+
+def interrupted_early(signum, _):
+    """Ctrl-C before the run has started (importing torch, parsing, making the environments, restoring a checkpoint):
+    nothing has been written yet."""
+    os.write(2, f"{PROG}: interrupted before the run started: nothing was written\n".encode())
+    os._exit(130)  # not SystemExit: raised inside an import or a C++ call, it would abort or read as another error
+
+
+if os.path.dirname(os.path.abspath(getattr(sys.modules["__main__"], "__file__", None) or "")) == os.path.dirname(
+        os.path.abspath(__file__)):  # `python sac.py` (not pytest, not a benchmark): one line from the first import on
+    signal.signal(signal.SIGINT, interrupted_early)
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -33,8 +47,6 @@ import torch.nn as nn
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
-
-PROG = os.path.basename(sys.argv[0])  # the script named in every message; parse_flags sets it from the flags' class
 
 
 @dataclass
@@ -94,6 +106,8 @@ class Run:
 
     def __init__(self, args_cls, check_args, make_env):
         self.sigint = signal.getsignal(signal.SIGINT)
+        if self.sigint is interrupted_early:  # restored at the end: Python's own Ctrl-C from then on
+            self.sigint = signal.default_int_handler
         signal.signal(signal.SIGINT, interrupted_early)  # until start() installs the stop handler: one line, exit 130
         args = parse_flags(args_cls, default=args_cls())  # (--help shows exp_name's default: the script's name)
         self.ckpt = load_checkpoint(args.resume, args_cls) if args.resume is not None else None
@@ -273,12 +287,6 @@ class Run:
             print(f"{PROG}: error: cannot write at step {self.step}: {what}; the last good checkpoint is kept",
                   file=sys.stderr)
             sys.exit(UNWRITABLE)
-
-
-def interrupted_early(signum, _):
-    """Ctrl-C before the run has started (parsing, making the environments, building the networks)."""
-    os.write(2, f"{PROG}: interrupted before the run started: nothing was written\n".encode())
-    sys.exit(130)
 
 
 def quiet_write_errors(hook_args):

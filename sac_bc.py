@@ -29,13 +29,14 @@ alike (offline, benchmarks/policy_eval.py likewise gives both 1).
 from dataclasses import dataclass
 from typing import NamedTuple
 
+# before torch: a Ctrl-C while it loads is one line, not a traceback
+from runkit import Diverged, Run, RunArgs, check_common, check_memory, fail, open_env
+
 import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-from runkit import Diverged, Run, RunArgs, check_common, check_memory, fail, open_env
 
 
 @dataclass

@@ -3,13 +3,14 @@
 import json
 from pathlib import Path
 
+import runkit
+
 import numpy as np
 import pytest
 import torch
 from conftest import ROOT, only_run_dir, read_scalars
 
 import fqe_offline as fo
-import runkit
 
 
 @pytest.fixture(autouse=True)

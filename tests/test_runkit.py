@@ -13,6 +13,8 @@ import subprocess
 import sys
 import time
 
+import runkit
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -31,7 +33,6 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
 
 import dqn
-import runkit
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import sweep_runner  # noqa: E402
@@ -513,6 +514,28 @@ def test_two_ctrl_c_in_quick_succession_quit_with_130_and_one_message(tmp_path):
         assert not (run_dir / "checkpoint.pt.tmp").exists()
         if (run_dir / "checkpoint.pt").exists():
             assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["loop"]["global_step"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script,env_id", [("dqn.py", "CartPole-v1"), ("sac.py", "Pendulum-v1")])
+def test_ctrl_c_while_the_script_starts_is_one_line_and_130(tmp_path, script, env_id):
+    """Ctrl-C while the script imports torch (0.4 s in) or makes its environments: exit 130, one line, no traceback,
+    and no run folder; from the first step on, the stop saves first (still one line)."""
+    for delay in (0.4, 1.2, 2.5):
+        cwd = tmp_path / str(delay)
+        cwd.mkdir()
+        proc = subprocess.Popen([sys.executable, str(ROOT / script), "--env-id", env_id, "--total-timesteps", "100000",
+                                 "--no-cuda"], cwd=cwd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True, preexec_fn=default_signals)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 130 and len(err.splitlines()) == 1 and "Traceback" not in err, (delay, err)
+        if delay == 0.4:  # still importing torch (about 1 s on the CI machines)
+            assert err == f"{script}: interrupted before the run started: nothing was written\n", err
+            assert not (cwd / "runs").exists()
+        elif "stopping after this step" not in err:
+            assert err == f"{script}: interrupted before the run started: nothing was written\n", (delay, err)
 
 
 @pytest.mark.slow
