@@ -269,6 +269,8 @@ class Run:
                 # W&B's own exit-time teardown (registered before this, so it runs after) would print the same
                 # failure again as a traceback: the warning above has said it
                 atexit.register(lambda: setattr(sys, "stderr", open(os.devnull, "w")))
+        if self.lock is not None:  # the OS would drop it at exit; main() called in a process that goes on needs it
+            self.lock.close()
         for s, handler in self.handlers.items():  # a stopping run ignores a repeated signal until it exits
             signal.signal(s, signal.SIG_IGN if self.stop or QUIT else handler)
         if not self.handlers:

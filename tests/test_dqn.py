@@ -159,9 +159,9 @@ def same_parameters(a, b):
 
 @pytest.mark.slow
 def test_lam_zero_is_dqn_bit_for_bit(run_script, tmp_path):
-    """dqn_doubel.py --lam 0 is dqn.py, parameter for parameter, after 300 gradient steps (batch 256) on MinAtar."""
+    """dqn_doubel.py --lam 0 is dqn.py, parameter for parameter, after 300 gradient steps (batch 64) on MinAtar."""
     flags = FAST + ["--env-id", "MinAtar/Breakout-v1", "--total-timesteps", 600, "--learning-starts", 301,
-                    "--eval-every", 0]
+                    "--eval-every", 0, "--batch-size", 64]
     models = {}
     for script, extra in [("dqn.py", []), ("dqn_doubel.py", ["--lam", 0]), ("dqn_doubel.py", ["--lam", 0.2])]:
         cwd = tmp_path / f"{script}{extra}"
@@ -281,7 +281,8 @@ def test_replay_buffer_at_episode_boundaries(script, tmp_path, monkeypatch):
 # Learning on a small budget
 
 LEARN = ["--env-id", "CartPole-v1", "--threads", "1", "--total-timesteps", 10_000, "--learning-starts", 1000,
-         "--batch-size", 64, "--exploration-fraction", 0.25, "--eval-every", 2500, "--eval-episodes", 5]
+         "--batch-size", 64, "--train-frequency", 2, "--exploration-fraction", 0.25, "--eval-every", 2500,
+         "--eval-episodes", 5, "--checkpoint-every", 0]
 
 
 @pytest.mark.slow

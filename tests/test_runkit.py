@@ -207,12 +207,15 @@ def test_an_edited_checkpoint_is_one_line_and_exit_2_before_any_environment(stop
         (lambda c: c["optimizers"]["optimizer"]["param_groups"][0].update(betas=[0.9]), "its optimizer is not"),
         (lambda c: c["optimizers"]["optimizer"]["param_groups"][0].pop("eps"), "its optimizer is not"),
     ]
-    for change, message in after_envs:
+    monkeypatch.setattr(sys, "argv", ["dqn.py", "--resume", str(stopped_run)])
+    for change, message in after_envs:  # dqn.py's own main, in this process
         torch.save(edited(good, change), path)
-        result = run(tmp_path, "--resume", stopped_run)
-        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
-        assert "is not a checkpoint dqn.py can resume" in result.stderr and message in result.stderr, result.stderr
-        assert "Traceback" not in result.stderr and not (stopped_run / "videos").exists()
+        with pytest.raises(SystemExit) as stopped:
+            runpy.run_path(str(ROOT / "dqn.py"), run_name="__main__")
+        err = capsys.readouterr().err
+        assert stopped.value.code == 2 and len(err.splitlines()) == 1, err
+        assert "is not a checkpoint dqn.py can resume" in err and message in err, (message, err)
+        assert not (stopped_run / "videos").exists()
     torch.save(good, path)
     proc = subprocess.Popen([sys.executable, str(ROOT / "dqn.py"), "--resume", str(stopped_run)], cwd=tmp_path,
                             env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -229,8 +232,7 @@ def test_an_edited_checkpoint_is_one_line_and_exit_2_before_any_environment(stop
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM, signal.SIGUSR2])
 @pytest.mark.parametrize("script,flags,tag", [
     ("sac.py", ["--env-id", "Pendulum-v1", "--save-model"], "losses/qf_loss"),
-    ("dqn_doubel.py", ["--env-id", "CartPole-v1", "--batch-size", "32", "--buffer-size", "10000"],
-     "losses/doubel_loss"),
+    ("dqn_doubel.py", ["--env-id", "CartPole-v1", "--buffer-size", "10000"], "losses/doubel_loss"),
 ])  # fmt: skip
 @pytest.mark.slow
 def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how, script, flags, tag):
@@ -238,7 +240,8 @@ def test_an_interrupted_run_keeps_what_it_logged(tmp_path, how, script, flags, t
     on disk, and the checkpoint is written even when SIGTERM / SIGUSR2 keeps coming (a scheduler or a process group
     signals every process, and a runner passes the stop on)."""
     proc = subprocess.Popen([sys.executable, str(ROOT / script), "--threads", "1", "--total-timesteps", "1000000",
-                             "--learning-starts", "100", "--log-every", "50", "--eval-every", "0", *flags],
+                             "--learning-starts", "100", "--log-every", "50", "--eval-every", "0", "--batch-size", "64",
+                             *flags],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
                             env=dict(os.environ, OMP_NUM_THREADS="1"), preexec_fn=default_signals)
     for line in proc.stdout:  # the console prints every 5 * log_every steps

@@ -118,7 +118,7 @@ def test_bias_correction_reaches_hidden_layers_only_and_g_learns_from_its_own_lo
 # ---------------------------------------------------------------------------------------------------------------------
 # Whole runs
 
-FAST = ["--env-id", "Hopper-v4", "--threads", "1", "--save-model", "--eval-episodes", "1"]
+FAST = ["--env-id", "Hopper-v4", "--threads", "1", "--save-model", "--eval-episodes", "1", "--batch-size", 64]
 
 
 @pytest.mark.slow
@@ -147,7 +147,7 @@ TAGS = {"charts/episodic_return", "charts/episodic_length", "charts/SPS", "eval/
 @pytest.mark.parametrize("script,extra_tags", [("sac.py", set()), ("sac_doubel.py", {"losses/doubel_loss"}),
                                                ("sac_doubel_nb.py", {"losses/doubel_loss", "losses/g_loss"})])
 def test_end_to_end_writes_the_documented_tags(run_script, tmp_path, script, extra_tags):
-    result = run_script(script, *FAST, "--total-timesteps", 1000, "--learning-starts", 400, "--eval-every", 500,
+    result = run_script(script, *FAST, "--total-timesteps", 600, "--learning-starts", 200, "--eval-every", 300,
                         "--log-every", 200, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     scalars = read_scalars(only_run_dir(tmp_path))
@@ -155,8 +155,8 @@ def test_end_to_end_writes_the_documented_tags(run_script, tmp_path, script, ext
     assert ("losses/g_loss" in scalars) == ("losses/g_loss" in extra_tags)
     for tag, points in scalars.items():
         assert np.all(np.isfinite([v for _, v in points])), tag
-    assert [s for s, _ in scalars["losses/qf_loss"]] == [400, 600, 800, 1000]
-    assert [s for s, _ in scalars["eval/episodic_return"]] == [500, 1000]
+    assert [s for s, _ in scalars["losses/qf_loss"]] == [200, 400, 600]
+    assert [s for s, _ in scalars["eval/episodic_return"]] == [300, 600]
     model = saved_model(tmp_path)  # loads back with weights_only=True
     # Gymnasium's "out of date" warning for the paper's v4 ids is one clean line, without ANSI codes
     assert result.stdout.count(f"note: Hopper-v4 is out of date in Gymnasium {gym.__version__} (a newer version "
@@ -239,7 +239,8 @@ def test_entropy_is_measured_in_the_squashed_space(module):
 def test_humanoid_temperature_falls(run_script, tmp_path):
     """On Humanoid-v4 (MBPO target entropy -2), alpha falls from 1 in the first updates, as it does on Hopper."""
     result = run_script("sac.py", "--env-id", "Humanoid-v4", "--threads", "1", "--total-timesteps", 900,
-                        "--learning-starts", 300, "--eval-every", 0, "--log-every", 300, cwd=tmp_path)
+                        "--learning-starts", 300, "--eval-every", 0, "--log-every", 300, "--buffer-size", 1000,
+                        "--checkpoint-every", 0, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     alphas = [v for _, v in read_scalars(only_run_dir(tmp_path))["losses/alpha"]]
     assert alphas[0] == 1.0 and alphas[-1] < 0.9, alphas
@@ -308,9 +309,10 @@ def test_replay_buffer_at_episode_boundaries(script, tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_sac_learns_pendulum(run_script, tmp_path):
-    """A random policy scores about -1200 on Pendulum-v1; after 5000 steps SAC scores far above it."""
+    """A random policy scores about -1200 on Pendulum-v1; after 5000 steps (batch 64) SAC scores far above it."""
     result = run_script("sac.py", "--env-id", "Pendulum-v1", "--threads", "1", "--total-timesteps", 5000,
-                        "--learning-starts", 1000, "--eval-every", 5000, "--eval-episodes", 5, cwd=tmp_path)
+                        "--learning-starts", 1000, "--eval-every", 5000, "--eval-episodes", 5, "--batch-size", 64,
+                        "--checkpoint-every", 0, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     scalars = read_scalars(only_run_dir(tmp_path))
     final_return = scalars["eval/episodic_return"][-1][1]

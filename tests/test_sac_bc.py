@@ -98,7 +98,8 @@ def test_model_losses_reach_features_and_models_only(layers):
 
 TOTAL, STARTS, EVERY = 300, 100, 150
 FLAGS = ["--env-id", "Hopper-v4", "--threads", 1, "--total-timesteps", TOTAL, "--learning-starts", STARTS,
-         "--eval-every", 150, "--eval-episodes", 1, "--log-every", 50, "--checkpoint-every", EVERY, "--save-model"]
+         "--eval-every", 150, "--eval-episodes", 1, "--log-every", 50, "--checkpoint-every", EVERY, "--save-model",
+         "--batch-size", 64]
 ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONHASHSEED="0")
 
 
