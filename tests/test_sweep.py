@@ -2,6 +2,8 @@
 under submitit's LocalExecutor, and the report's numbers against an independent computation."""
 
 import calendar
+import contextlib
+import io
 import json
 import math
 import os
@@ -29,9 +31,34 @@ import sweep_runner  # noqa: E402
 
 
 def run_sweep(*args, timeout=300):
+    """`python benchmarks/sweep.py <args>` from the repository root; a dry run in this process (sweep_here)."""
+    if "--dry-run" in map(str, args):
+        return sweep_here(*args)
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     return subprocess.run([sys.executable, str(SWEEP), *map(str, args)], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=timeout)
+
+
+def sweep_here(*args):
+    """sweep.py's main() in this process, as `python benchmarks/sweep.py <args>` from the repository root, for what
+    starts no job (dry runs, refusals): the same exit code, stdout and stderr, without a torch import each."""
+    argv, out, err = [str(SWEEP), *map(str, args)], io.StringIO(), io.StringIO()
+    saved = sys.argv, os.getcwd(), sys.modules["runkit"].PROG if "runkit" in sys.modules else None
+    sys.argv = argv
+    os.chdir(ROOT)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = sweep.main()
+            except SystemExit as e:
+                code = e.code
+    finally:
+        sys.argv = saved[0]
+        os.chdir(saved[1])
+        if saved[2] is not None:
+            sys.modules["runkit"].PROG = saved[2]
+    code = 0 if code is None else code if isinstance(code, int) else 1
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 
 def run_sweep_help(script):
@@ -77,7 +104,7 @@ def results(tmp_path):
 ])  # fmt: skip
 def test_bad_flags_one_line_exit_2(flags, message, tmp_path):
     (tmp_path / "file").write_text("a file, not a folder")
-    p = run_sweep(*[f.format(file=tmp_path / "file", dir=tmp_path) for f in flags])
+    p = sweep_here(*[f.format(file=tmp_path / "file", dir=tmp_path) for f in flags])
     message = message.format(file=tmp_path / "file", dir=tmp_path)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
