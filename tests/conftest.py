@@ -1,6 +1,9 @@
 """Shared test helpers: run a script as a user would, and read back what it logged."""
 
+import contextlib
+import io
 import os
+import runpy
 import signal
 import subprocess
 import sys
@@ -19,6 +22,30 @@ def default_signals():
     """Popen's preexec_fn: undo an inherited SIG_IGN for SIGINT (a shell's background jobs ignore it), so that a
     test's Ctrl-C reaches the script as it would from a terminal."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def main_here(script, *args, cwd):
+    """`python <script> <args>` from `cwd`, but in this process (runpy, as __main__): the exit code and stderr of a
+    refusal without a new interpreter importing torch. Only for what stops before the run starts."""
+    argv, out, err = [script, *map(str, args)], io.StringIO(), io.StringIO()
+    runkit = sys.modules.get("runkit")
+    saved = sys.argv, os.getcwd(), signal.getsignal(signal.SIGINT), runkit and runkit.PROG
+    sys.argv = argv
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                runpy.run_path(str(ROOT / script), run_name="__main__")
+                code = 0
+            except SystemExit as e:
+                code = e.code
+    finally:
+        sys.argv = saved[0]
+        os.chdir(saved[1])
+        signal.signal(signal.SIGINT, saved[2])  # a refusal in Run() leaves its start-up handler installed
+        if runkit is not None:
+            runkit.PROG = saved[3]
+    return subprocess.CompletedProcess(argv, 0 if code is None else code, out.getvalue(), err.getvalue())
 
 
 def _run(script, *args, cwd, timeout=600):

@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, only_run_dir, read_scalars
+from conftest import ROOT, main_here, only_run_dir, read_scalars
 
 import dqn
 import dqn_doubel
@@ -208,14 +208,14 @@ def test_same_seed_same_logs(run_script, tmp_path):
         cwd = tmp_path / str(i)
         cwd.mkdir()
         result = run_script("dqn_doubel.py", *FAST, "--env-id", "MinAtar/Breakout-v1", "--seed", seed,
-                            "--total-timesteps", 800, "--learning-starts", 400, "--batch-size", 64, "--eval-every", 400,
+                            "--total-timesteps", 600, "--learning-starts", 300, "--batch-size", 64, "--eval-every", 300,
                             "--log-every", 100, cwd=cwd)
         assert result.returncode == 0, result.stderr
         scalars = read_scalars(only_run_dir(cwd))
         del scalars["charts/SPS"]  # wall-clock time, the one thing allowed to differ
         logs.append(scalars)
     assert logs[0] == logs[1]
-    assert len(logs[0]["losses/doubel_loss"]) == 5  # steps 400, 500, ..., 800
+    assert len(logs[0]["losses/doubel_loss"]) == 4  # steps 300, 400, 500, 600
     assert logs[0] != logs[2]  # and the seed is what fixes them
 
 
@@ -308,8 +308,8 @@ def test_learns_cartpole(run_script, tmp_path, script):
     ("dqn_doubel.py", ["--lam", "-0.1"], "--lam"),
     ("dqn_doubel.py", ["--batch-size", "0"], "--batch-size"),
 ])
-def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, message):
-    result = run_script(script, *args, timeout=120)
+def test_bad_input_exits_2_with_one_line(tmp_path, script, args, message):
+    result = main_here(script, *args, cwd=tmp_path)  # the script's main, in this process (a shell's run: test_runkit)
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and message in lines[0] and lines[0].startswith(f"{script}: error:"), result.stderr

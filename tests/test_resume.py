@@ -11,7 +11,7 @@ import time
 
 import pytest
 import torch
-from conftest import ROOT, default_signals, only_run_dir, read_scalars
+from conftest import ROOT, default_signals, main_here, only_run_dir, read_scalars
 
 # script, flags, checkpoint cadence, target_every, learning_starts: every checkpoint lands between two target copies
 CASES = {
@@ -119,8 +119,7 @@ def test_bad_resumes_are_refused(tmp_path):
     run_dir = only_run_dir(tmp_path)
     path = run_dir / "checkpoint.pt"
     good = path.read_bytes()
-    run = lambda *extra: subprocess.run(command(script, "--resume", run_dir, *extra), cwd=tmp_path, env=ENV,
-                                        capture_output=True, text=True, timeout=120)
+    run = lambda *extra: main_here(script, "--resume", run_dir, *extra, cwd=tmp_path)  # each stops before the run
 
     result = run("--lam", 0.5)  # the stored run has lam 0.2
     assert one_line_error(result, script, "--lam 0.5 contradicts"), result.stderr

@@ -10,7 +10,15 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, assert_same_parameters, exits_2_with_one_line, only_run_dir, read_scalars, saved_model
+from conftest import (
+    ROOT,
+    assert_same_parameters,
+    exits_2_with_one_line,
+    main_here,
+    only_run_dir,
+    read_scalars,
+    saved_model,
+)
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
 
@@ -184,14 +192,14 @@ def test_same_seed_same_logs(run_script, tmp_path):
     for i in range(2):
         cwd = tmp_path / str(i)
         cwd.mkdir()
-        result = run_script("sac_doubel_nb.py", *FAST, "--total-timesteps", 800, "--learning-starts", 400,
-                            "--eval-every", 400, "--log-every", 100, cwd=cwd)
+        result = run_script("sac_doubel_nb.py", *FAST, "--total-timesteps", 600, "--learning-starts", 300,
+                            "--eval-every", 300, "--log-every", 100, cwd=cwd)
         assert result.returncode == 0, result.stderr
         scalars = read_scalars(only_run_dir(cwd))
         del scalars["charts/SPS"]  # wall-clock time, the one thing allowed to differ
         logs.append(scalars)
     assert logs[0] == logs[1]
-    assert len(logs[0]["losses/doubel_loss"]) == 5  # steps 400, 500, ..., 800
+    assert len(logs[0]["losses/doubel_loss"]) == 4  # steps 300, 400, 500, 600
 
 
 @pytest.mark.parametrize("script", ["sac.py", "sac_doubel.py", "sac_doubel_nb.py"])
@@ -333,8 +341,8 @@ def test_sac_learns_pendulum(run_script, tmp_path):
     ("sac_doubel_nb.py", ["--lam", "-1"], "--lam"),
     ("sac_doubel_nb.py", ["--env-id", "Hopper-v99"], "unknown environment"),
 ])
-def test_bad_input_exits_2_with_one_line(run_script, tmp_path, script, args, message):
-    result = run_script(script, *args, timeout=120)
+def test_bad_input_exits_2_with_one_line(tmp_path, script, args, message):
+    result = main_here(script, *args, cwd=tmp_path)  # the script's main, in this process (a shell's run: test_runkit)
     assert result.returncode == 2
     lines = [line for line in result.stderr.splitlines() if line.strip() and "Warn" not in line]
     assert len(lines) == 1 and message in lines[0] and lines[0].startswith(f"{script}: error:"), result.stderr
