@@ -46,6 +46,8 @@ def sweep_here(*args):
     saved = sys.argv, os.getcwd(), sys.modules["runkit"].PROG if "runkit" in sys.modules else None
     sys.argv = argv
     os.chdir(ROOT)
+    if saved[2] is not None:  # as a new process has it: runkit.PROG from argv[0], not from a script run before
+        sys.modules["runkit"].PROG = "sweep.py"
     try:
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             try:
