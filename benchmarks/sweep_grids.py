@@ -112,10 +112,12 @@ GRIDS = {
     # whose SAC the paper used, defaults to -dim(A) = -6. --save-model: seed 1's policies are committed to watch
     "walker-500k-entropy": Grid(("SAC (entropy -6)", "DouBel (entropy -6)"), ("Walker2d-v4",), (1, 2, 3, 4, 5),
                                 500_000, common_flags=("--checkpoint-every", "10000", "--save-model"),
-                                note="Seed 1 of both variants started on 4dc705f's scripts, before the machinery moved "
-                                     "into runkit.py, and was stopped at 110,468 and 88,063 steps; it resumes on the "
-                                     "runkit.py scripts, which `python benchmarks/bitwise_check.py --base d00ab40` "
-                                     "found to compute the same, bit for bit ([bitwise_check.md](bitwise_check.md)); "
+                                note="Seed 1 of both variants started on 4dc705f's scripts (d00ab40's with the "
+                                     "losses/entropy tag added, as that session recorded; its work never landed, so "
+                                     "the commit is not in this history), before the machinery moved into runkit.py, "
+                                     "and was stopped at 110,468 and 88,063 steps; it resumes on the runkit.py "
+                                     "scripts, which `python benchmarks/bitwise_check.py --base d00ab40` found to "
+                                     "compute the same, bit for bit ([bitwise_check.md](bitwise_check.md)); "
                                      "such a run is marked ✱ in the last table"),
     # Table 2's DouBel (NB) cell at the paper's budget (walker-500k has its SAC and DouBel)
     "walker-500k-nb": Grid(("DouBel (NB)",), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,

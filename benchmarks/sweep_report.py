@@ -411,6 +411,9 @@ TITLES = {
     "sb3-baseline": "# sac.py beside stable-baselines3's SAC, the library the paper's SAC is (Walker2d-v4, 100K steps)",
     "walker-500k": "# Table 2 at the paper's budget: SAC and DouBel on Walker2d-v4, 500K steps",
     "walker-500k-h3": "# Table 2 at the paper's budget, three-layer critics: SAC (H3) and DouBel (H3) on Walker2d-v4",
+    "walker-500k-entropy": "# Target entropy -6 against -3: SAC and DouBel on Walker2d-v4, 500K steps (Table 2's SAC)",
+    "walker-500k-nb": "# DouBel (NB), no bias correction, at the paper's budget: Walker2d-v4, 500K steps (Table 2)",
+    "walker-500k-t10": "# SAC (T10), a hard target copy every 10 steps, at the paper's budget: Walker2d-v4, 500K steps",
 }
 
 
