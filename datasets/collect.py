@@ -21,18 +21,29 @@ import math
 import os
 import random
 import shutil
+import signal
 import sys
 import tempfile
 import time
 import warnings
 from dataclasses import dataclass
 
-import gymnasium as gym
-import numpy as np
-import torch
-import torch.nn as nn
-import torch.optim as optim
-from torch.distributions.normal import Normal
+
+def interrupted_early(signum, _):
+    """Ctrl-C before the PPO has started (importing torch, checking the flags): nothing has been written yet."""
+    os.write(2, b"collect.py: interrupted before the PPO started: nothing was written\n")
+    os._exit(130)  # not an exception: raised inside an import it would read as another error
+
+
+if __name__ == "__main__":  # before torch: a Ctrl-C while it loads is one line, not a traceback
+    signal.signal(signal.SIGINT, interrupted_early)
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.optim as optim  # noqa: E402
+from torch.distributions.normal import Normal  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # runkit.py: the repository's top
 from runkit import fail, parse_flags  # noqa: E402  (the one-line errors every script shares)
@@ -330,8 +341,9 @@ def check_args(args):
 
 
 def save_npz(path, **arrays):
-    """np.savez_compressed to a temporary file, then renamed: an interrupt never leaves a truncated file."""
-    tmp = path + ".part.npz"
+    """np.savez_compressed to a hidden temporary file, then renamed: an interrupt never leaves a truncated file, and a
+    leftover temporary never matches `step_*.npz`."""
+    tmp = os.path.join(os.path.dirname(path), "." + os.path.basename(path) + ".part.npz")
     np.savez_compressed(tmp, **arrays)
     os.replace(tmp, path)
 
@@ -347,16 +359,32 @@ def load_snapshots(folder):
     """([(global_step, deterministic return, actor state, obs mean, obs var)] by step, the run's PPO budget)."""
     out, total = [], None
     for path in sorted(glob.glob(os.path.join(folder, "step_*.npz"))):
-        with np.load(path, allow_pickle=False) as f:
-            state = {k[len("actor."):]: torch.as_tensor(f[k]) for k in f.files if k.startswith("actor.")}
-            out.append((int(f["step"]), float(f["det_return"]), state, f["obs_mean"], f["obs_var"]))
-            total = int(f["ppo_total_timesteps"])
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                state = {k[len("actor."):]: torch.as_tensor(f[k]) for k in f.files if k.startswith("actor.")}
+                out.append((int(f["step"]), float(f["det_return"]), state, f["obs_mean"], f["obs_var"]))
+                total = int(f["ppo_total_timesteps"])
+        except Exception as e:  # truncated, not an npz, a key missing
+            fail(f"--from-snapshots: cannot read {path} ({type(e).__name__}: {e}); move it away and run again")
     return out, total
+
+
+def interrupted(snap_dir):
+    """SIGINT / SIGTERM: one line and exit 128 + the signal. Every snapshot on disk is whole (each is renamed into
+    place once written), so the line says how to make the datasets from them."""
+    def handler(signum, _):
+        kept = len(glob.glob(os.path.join(snap_dir, "step_*.npz")))
+        os.write(2, f"collect.py: interrupted: {kept} snapshot(s) kept in {snap_dir}; `--from-snapshots {snap_dir}`"
+                    " makes the datasets from them\n".encode())
+        os._exit(128 + signum)  # not an exception: raised inside a torch or MuJoCo call it would read as another error
+    return handler
 
 
 if __name__ == "__main__":
     args = parse_flags(Args)
     check_args(args)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, interrupted(args.from_snapshots or dataset_paths(args)[2]))
     torch.set_num_threads(args.threads)
     random.seed(args.seed)
     np.random.seed(args.seed)

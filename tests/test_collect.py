@@ -3,14 +3,18 @@ refused before the PPO, output that never replaces a file unasked, snapshots kep
 
 import importlib.util
 import json
+import os
 import shutil
+import signal
 import subprocess
+import sys
+import time
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, default_signals
 
 spec = importlib.util.spec_from_file_location("collect", ROOT / "datasets" / "collect.py")
 collect = importlib.util.module_from_spec(spec)
@@ -272,3 +276,42 @@ def test_collect_all_needs_overwrite_to_replace_the_committed_datasets(tmp_path)
                        text=True, cwd=tmp_path, timeout=60)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "--overwrite" in p.stderr, p.stderr
     assert sorted(q.name for q in tmp_path.rglob("*")) == ["collect_all.sh", "datasets"]  # nothing made
+
+
+@pytest.mark.slow
+def test_ctrl_c_is_one_line_and_keeps_every_snapshot(run_script, tmp_path):
+    """Ctrl-C while torch loads: one line, exit 130, nothing written. Ctrl-C during the PPO: one line that says where
+    the snapshots are, exit 130; they are all whole and `--from-snapshots` makes the datasets from them. A snapshot
+    that cannot be read is one line, not a traceback."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    cmd = [sys.executable, str(ROOT / "datasets" / "collect.py"), *map(str, TINY_PPO), "--total-timesteps", "10000000"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=default_signals)
+    time.sleep(0.3)  # importing torch
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err == "collect.py: interrupted before the PPO started: nothing was written\n"
+    assert not (tmp_path / "runs").exists()
+
+    proc = subprocess.Popen([*cmd, "--out-dir", "out"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, preexec_fn=default_signals)
+    seen = 0
+    while seen < 3:  # three snapshots taken, the PPO going on
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+        seen += line.startswith("snapshot step=")
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    snaps = tmp_path / "out" / "Hopper.snapshots"
+    assert proc.returncode == 130 and len(err.splitlines()) == 1, err
+    assert err.startswith("collect.py: interrupted: ") and f"--from-snapshots {snaps.relative_to(tmp_path)}" in err
+    kept, total = collect.load_snapshots(snaps)
+    assert len(kept) >= 3 and total == 10_000_000
+    p = run_script("datasets/collect.py", *TINY_PPO, "--from-snapshots", snaps, "--out-dir", "again")
+    assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in (tmp_path / "again").glob("Hopper.*.npz")) == [f"Hopper.{i}.npz" for i in range(3)]
+
+    (snaps / "step_999999999.npz").write_bytes(b"cut short by a full disk")
+    with pytest.raises(SystemExit) as e:
+        collect.load_snapshots(snaps)
+    assert e.value.code == 2
