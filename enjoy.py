@@ -165,6 +165,12 @@ def make_env(env_id, render):
     for w in caught:  # "Hopper-v4 is out of date": the training run noted it; the model needs the version it learned
         if "is out of date" not in str(w.message):
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    if render and hasattr(env.unwrapped, "mujoco_renderer"):
+        import mujoco  # the locomotion models' camera "track" follows the body; Gymnasium's default one stays put
+
+        camera = mujoco.mj_name2id(env.unwrapped.model, mujoco.mjtObj.mjOBJ_CAMERA, "track")
+        if camera >= 0:
+            env.unwrapped.mujoco_renderer.camera_id = camera
     return env
 
 

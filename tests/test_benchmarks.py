@@ -200,6 +200,9 @@ def test_sac_learning_never_replaces_a_report_unasked(tmp_path, monkeypatch, cap
     ("install_sizes.py", ["--python", "3"], "--python '3': expected MAJOR.MINOR"),  # before pip runs
     ("install_sizes.py", ["--out", "EXISTING"], "exists; pass --overwrite"),
     ("sac_speed.py", ["--learning-check", "--check-dir", "/proc/nope"], "cannot write to --check-dir /proc/nope"),
+    ("policy_gif.py", ["no-such-model.pt"], "no such model file: no-such-model.pt"),
+    ("policy_gif.py", ["EXISTING", "--out", "EXISTING"], "--out must end in .gif"),
+    ("policy_gif.py", ["EXISTING", "--seconds", "nan"], "--seconds in (0, 60]"),
 ])  # fmt: skip
 def test_benchmark_bad_input_is_one_line_and_leaves_the_output(script, flags, expected, run_script, tmp_path):
     (tmp_path / "EXISTING").write_text("committed")

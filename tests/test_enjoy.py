@@ -8,6 +8,8 @@ import os
 import re
 import runpy
 import shutil
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -255,6 +257,34 @@ def test_capture_video_mujoco_headless(tmp_path):
     decoded = read_video(tmp_path / "v" / "model-seed1-episode-0.mp4")
     assert result["lengths"][0] < 1000 and len(decoded) == result["lengths"][0] + 1
     assert decoded[0].shape == (480, 480, 3) and decoded[0].std() > 10  # a picture, not a blank frame
+
+
+@pytest.mark.slow
+def test_the_video_camera_follows_a_walker_that_has_walked_away(tmp_path):
+    """Gymnasium's default camera of the MuJoCo tasks stays where the episode began, so a policy that walks leaves
+    the picture within seconds; enjoy.py renders from the model's "track" camera, which follows the body. The walker
+    is moved 20 m along the track: its orange limbs must still fill part of the frame (none are seen without it)."""
+    code = """
+import sys, enjoy
+env = enjoy.make_env("Walker2d-v4", render=True)
+if sys.argv[1] == "default":
+    env.unwrapped.mujoco_renderer.camera_id = -1  # Gymnasium's free camera
+env.reset(seed=0)
+sim = env.unwrapped
+qpos = sim.data.qpos.copy()
+qpos[0] = 20.0
+sim.set_state(qpos, 0 * sim.data.qvel)
+frame = env.render().astype(int)
+print(((frame[..., 0] > frame[..., 1] + 40) & (frame[..., 0] > frame[..., 2] + 40)).sum())
+"""
+    env = dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(ROOT))
+    orange = {}
+    for camera in ("track", "default"):
+        out = subprocess.run([sys.executable, "-W", "ignore", "-c", code, camera], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr
+        orange[camera] = int(out.stdout.split()[-1])
+    assert orange["track"] > 50 and orange["default"] == 0, orange
 
 
 def test_video_frames_of_minatar_are_uint8_and_large():
