@@ -1147,6 +1147,31 @@ def against_lines(raw_dir, grid, runs, label, paper_label, others):
     return lines + [""]
 
 
+def nb_loss_lines(raw_dir, grid, runs, window=50_000):
+    """walker-500k-nb: the bias correction at work. Per run, the mean over the last 50K steps of g's regression loss
+    and of the DouBel and FQE losses, beside walker-500k's DouBel of the same seeds (which has no g)."""
+    env, budget = grid.envs[0], grid.total_timesteps
+    theirs = [(j, *load_run(j)) for j in list_jobs("walker-500k", GRIDS["walker-500k"], raw_dir, seeds=grid.seeds)
+              if j["variant"] == "DouBel" and job_done(j)]
+    tags = ("losses/g_loss", "losses/doubel_loss", "losses/qf_loss")
+    rows = []
+    for lab, rs in (("DouBel (NB)", runs.get((env, "DouBel (NB)"), [])), ("DouBel (walker-500k)", theirs)):
+        cells = []
+        for tag in tags:
+            vals = [np.mean(v) for r in rs if (v := [x for s, x in r[2].get(tag, []) if s > budget - window])]
+            cells.append(fmt_ci3(vals) if vals else "-")
+        if rs:
+            rows.append(f"| {lab} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    return [f"#### {env}: the bias correction's losses, last {window // 1000}K steps", "",
+            "`losses/g_loss` is the value network g's regression loss (g(s') - V(s'))^2 (Alg. 2, line 4): how "
+            "closely g tracks the next state's value that the correction needs; `losses/doubel_loss` is lam x the "
+            "residual term (for NB with the correction subtracted, so it can be negative), `losses/qf_loss` FQE's "
+            "loss, per critic. Per run, the mean over the logged steps; mean ± 95% t CI over the runs.", "",
+            "| variant | g_loss | doubel_loss | qf_loss |", "|---|---|---|---|", *rows, ""]
+
+
 def grid_lines(args, out, g, dirs):
     """One grid's section of the page: its runs, a table per environment, every run's provenance, what is left."""
     grid = GRIDS[g]
@@ -1173,6 +1198,7 @@ def grid_lines(args, out, g, dirs):
         lines += entropy_lines(args.raw_dir, grid, runs)
     if g == "walker-500k-nb":
         lines += against_lines(args.raw_dir, grid, runs, "DouBel (NB)", "DouBel (NB)", ("DouBel", "SAC"))
+        lines += nb_loss_lines(args.raw_dir, grid, runs)
     if g == "walker-500k-t10":
         lines += against_lines(args.raw_dir, grid, runs, "SAC (T10)", "SAC (T10)", ("SAC", "DouBel"))
     facts, per_env = {}, []

@@ -750,6 +750,21 @@ def test_three_readings_of_the_return_and_their_welch_intervals():
         assert name in diff, diff
 
 
+def test_the_nb_page_shows_the_bias_corrections_losses_over_the_last_50k_steps(tmp_path):
+    """walker-500k-nb's loss table: per run the mean of g_loss, doubel_loss and qf_loss over the last 50K steps (an
+    early value is outside the window), then mean over the runs; without walker-500k's runs only NB's row."""
+    grid = sweep_grids.GRIDS["walker-500k-nb"]
+
+    def run(g):
+        return (None, None, {"losses/g_loss": [(100_000, 1e6), (460_000, g), (500_000, g + 2.0)],
+                             "losses/doubel_loss": [(460_000, -0.5), (500_000, -0.5)],
+                             "losses/qf_loss": [(500_000, 20.0)]})
+    lines = sweep_report.nb_loss_lines(tmp_path, grid, {("Walker2d-v4", "DouBel (NB)"): [run(3.0), run(5.0)]})
+    rows = [line for line in lines if line.startswith("| DouBel")]
+    assert rows == ["| DouBel (NB) | 5 ± 13 (n=2) | -0.5 ± 0 (n=2) | 20 ± 0 (n=2) |"]  # g: runs 4 and 6, t CI
+    assert sweep_report.nb_loss_lines(tmp_path, grid, {}) == []
+
+
 def test_a_dip_is_a_second_half_evaluation_below_half_the_best_before_it():
     """Fig. 5's erratic seeds, counted: a low first-half value and a value low only against a later best are no dip;
     a run without a dip says 0, and every run is listed by seed."""
