@@ -118,7 +118,15 @@ GRIDS = {
                                      "and was stopped at 110,468 and 88,063 steps; it resumes on the runkit.py "
                                      "scripts, which `python benchmarks/bitwise_check.py --base d00ab40` found to "
                                      "compute the same, bit for bit ([bitwise_check.md](bitwise_check.md)); "
-                                     "such a run is marked ✱ in the last table"),
+                                     "such a run is marked ✱ in the last table.\n\n"
+                                     "![DouBel (entropy -6), seed 1, 500K steps](walker_500k_entropy_doubel_seed1.gif)"
+                                     "\n\nThe seed-1 DouBel (entropy -6) policy at 500K steps (its committed "
+                                     "`model.pt`): the first 4 s of one deterministic episode (return 5302 over "
+                                     "1000 steps), made by `python benchmarks/policy_gif.py benchmarks/results/"
+                                     "sweep_raw/walker-500k-entropy/DouBel_entropy_-6/Walker2d-v4/seed1/runs/"
+                                     "Walker2d-v4__sac_doubel__1__1798137134/model.pt --out benchmarks/results/"
+                                     "walker_500k_entropy_doubel_seed1.gif`, which records it with `enjoy.py "
+                                     "--capture-video --episodes 1 --seed 1`"),
     # Table 2's DouBel (NB) cell at the paper's budget (walker-500k has its SAC and DouBel)
     "walker-500k-nb": Grid(("DouBel (NB)",), ("Walker2d-v4",), tuple(range(1, 9)), 500_000,
                            common_flags=("--checkpoint-every", "10000", "--save-model")),
