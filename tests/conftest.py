@@ -24,12 +24,17 @@ def default_signals():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2)  # what a run's stop handler takes over
+
+
 def main_here(script, *args, cwd):
-    """`python <script> <args>` from `cwd`, but in this process (runpy, as __main__): the exit code and stderr of a
-    refusal without a new interpreter importing torch. Only for what stops before the run starts."""
+    """`python <script> <args>` from `cwd`, but in this process (runpy, as __main__): the exit code and stderr
+    without a new interpreter importing torch (about 5 s of CPU a run). For refusals, and for runs that a test
+    compares with each other (equivalences): what happens on start-up, on a signal or at exit is tested in real
+    processes."""
     argv, out, err = [script, *map(str, args)], io.StringIO(), io.StringIO()
     runkit = sys.modules.get("runkit")
-    saved = sys.argv, os.getcwd(), signal.getsignal(signal.SIGINT), runkit and runkit.PROG
+    saved = sys.argv, os.getcwd(), [signal.getsignal(s) for s in SIGNALS], runkit and runkit.PROG
     sys.argv = argv
     os.chdir(cwd)
     try:
@@ -42,7 +47,8 @@ def main_here(script, *args, cwd):
     finally:
         sys.argv = saved[0]
         os.chdir(saved[1])
-        signal.signal(signal.SIGINT, saved[2])  # a refusal in Run() leaves its start-up handler installed
+        for s, handler in zip(SIGNALS, saved[2]):  # a refusal in Run() leaves its start-up handler, a run its own
+            signal.signal(s, handler)
         if runkit is not None:
             runkit.PROG = saved[3]
     return subprocess.CompletedProcess(argv, 0 if code is None else code, out.getvalue(), err.getvalue())

@@ -166,7 +166,8 @@ def test_lam_zero_is_dqn_bit_for_bit(run_script, tmp_path):
     for script, extra in [("dqn.py", []), ("dqn_doubel.py", ["--lam", 0]), ("dqn_doubel.py", ["--lam", 0.2])]:
         cwd = tmp_path / f"{script}{extra}"
         cwd.mkdir()
-        result = run_script(script, *flags, *extra, cwd=cwd)
+        # in this process (no new interpreter): the runs are compared, their start-up is tested elsewhere
+        result = main_here(script, *flags, *extra, cwd=cwd)
         assert result.returncode == 0, result.stderr
         models[script, tuple(extra)] = saved_model(cwd)
     reference = models["dqn.py", ()]
@@ -207,7 +208,8 @@ def test_same_seed_same_logs(run_script, tmp_path):
     for i, seed in enumerate([1, 1, 2]):
         cwd = tmp_path / str(i)
         cwd.mkdir()
-        result = run_script("dqn_doubel.py", *FAST, "--env-id", "MinAtar/Breakout-v1", "--seed", seed,
+        # in this process (no new interpreter): the runs are compared; sac.py's same-seed test runs in real processes
+        result = main_here("dqn_doubel.py", *FAST, "--env-id", "MinAtar/Breakout-v1", "--seed", seed,
                             "--total-timesteps", 600, "--learning-starts", 300, "--batch-size", 64, "--eval-every", 300,
                             "--log-every", 100, cwd=cwd)
         assert result.returncode == 0, result.stderr
@@ -327,7 +329,8 @@ def test_log_every_does_not_change_training(run_script, tmp_path, script):
     for log_every, points, every in ((25, 7, 0), (150, 2, 200)):  # logs at 150, 175, ..., 300 or at 150, 300
         cwd = tmp_path / str(log_every)
         cwd.mkdir()
-        result = run_script(script, *FAST, "--env-id", "CartPole-v1", "--total-timesteps", 300, "--learning-starts",
+        # in this process (no new interpreter): the runs are compared, their start-up is tested elsewhere
+        result = main_here(script, *FAST, "--env-id", "CartPole-v1", "--total-timesteps", 300, "--learning-starts",
                             150, "--batch-size", 32, "--eval-every", every, "--checkpoint-every", every, "--log-every",
                             log_every, cwd=cwd)
         assert result.returncode == 0, result.stderr

@@ -138,7 +138,8 @@ def test_lam_zero_is_sac_bit_for_bit(run_script, tmp_path):
                           ("sac_doubel.py", ["--lam", 0.1])]:
         cwd = tmp_path / f"{script}{extra}"
         cwd.mkdir()
-        result = run_script(script, *flags, *extra, cwd=cwd)
+        # in this process (no new interpreter): the runs are compared, their start-up is tested elsewhere
+        result = main_here(script, *flags, *extra, cwd=cwd)
         assert result.returncode == 0, result.stderr
         models[script, tuple(extra)] = saved_model(cwd)
     reference = models["sac.py", ()]
@@ -212,7 +213,8 @@ def test_log_every_does_not_change_training(run_script, tmp_path, script):
     for log_every, points, every in ((50, 6, 0), (250, 2, 300)):  # logs at 250, 300, ..., 500 or at 250, 500
         cwd = tmp_path / str(log_every)
         cwd.mkdir()
-        result = run_script(script, *FAST, "--total-timesteps", 500, "--learning-starts", 250, "--eval-every", every,
+        # in this process (no new interpreter): the runs are compared, their start-up is tested elsewhere
+        result = main_here(script, *FAST, "--total-timesteps", 500, "--learning-starts", 250, "--eval-every", every,
                             "--checkpoint-every", every, "--log-every", log_every, cwd=cwd)
         assert result.returncode == 0, result.stderr
         assert len(read_scalars(only_run_dir(cwd))["losses/bellman_error"]) == points
