@@ -72,6 +72,8 @@ def main():
         with VideoFileClip(str(mp4s[0])) as clip:
             short = clip.subclipped(0, min(args.seconds, clip.duration)).resized(width=args.width)
             part = out.with_name("." + out.name + ".part.gif")
+            if os.path.lexists(part):  # a leftover, or a link someone planted: never written through
+                os.unlink(part)
             short.write_gif(str(part), fps=args.fps, logger=None)
             os.replace(part, out)
             print(f"{out}: {out.stat().st_size / 1024:.0f} KiB, {short.duration:.1f} s at {args.fps} fps, "
