@@ -158,7 +158,7 @@ def same_parameters(a, b):
 
 
 @pytest.mark.slow
-def test_lam_zero_is_dqn_bit_for_bit(run_script, tmp_path):
+def test_lam_zero_is_dqn_bit_for_bit(tmp_path):
     """dqn_doubel.py --lam 0 is dqn.py, parameter for parameter, after 300 gradient steps (batch 64) on MinAtar."""
     flags = FAST + ["--env-id", "MinAtar/Breakout-v1", "--total-timesteps", 600, "--learning-starts", 301,
                     "--eval-every", 0, "--batch-size", 64]
@@ -203,7 +203,7 @@ def test_end_to_end_writes_the_documented_tags(run_script, tmp_path, script, env
 
 
 @pytest.mark.slow
-def test_same_seed_same_logs(run_script, tmp_path):
+def test_same_seed_same_logs(tmp_path):
     logs = []
     for i, seed in enumerate([1, 1, 2]):
         cwd = tmp_path / str(i)
@@ -321,7 +321,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, script, args, message):
 
 @pytest.mark.parametrize("script", ["dqn.py", "dqn_doubel.py"])
 @pytest.mark.slow
-def test_log_every_does_not_change_training(run_script, tmp_path, script):
+def test_log_every_does_not_change_training(tmp_path, script):
     """Logging reads the update's own batch and draws from no generator (epsilon-greedy uses Python's random, the
     batches torch's), nor do evaluation and checkpoints: --log-every 25 with neither, and --log-every 150 with an
     evaluation and a checkpoint mid-run, train the same network, bit for bit."""

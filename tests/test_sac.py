@@ -130,7 +130,7 @@ FAST = ["--env-id", "Hopper-v4", "--threads", "1", "--save-model", "--eval-episo
 
 
 @pytest.mark.slow
-def test_lam_zero_is_sac_bit_for_bit(run_script, tmp_path):
+def test_lam_zero_is_sac_bit_for_bit(tmp_path):
     """sac_doubel.py --lam 0 --target-every 0 and sac_doubel_nb.py --lam 0 are sac.py, parameter for parameter."""
     flags = FAST + ["--total-timesteps", 500, "--learning-starts", 250, "--eval-every", 0, "--target-every", 0]
     models = {}
@@ -205,7 +205,7 @@ def test_same_seed_same_logs(run_script, tmp_path):
 
 @pytest.mark.parametrize("script", ["sac.py", "sac_doubel.py", "sac_doubel_nb.py"])
 @pytest.mark.slow
-def test_log_every_does_not_change_training(run_script, tmp_path, script):
+def test_log_every_does_not_change_training(tmp_path, script):
     """Logging reads the update's own a', evaluation and checkpoints draw from no training generator: --log-every 50
     with no evaluation or checkpoint, and --log-every 250 with an evaluation and a checkpoint mid-run, train the same
     networks, bit for bit."""
