@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 # before torch: a Ctrl-C while it loads is one line, not a traceback
-from runkit import fail, parse_flags
+from runkit import fail, parse_flags, record_video, track_camera
 
 import gymnasium as gym
 import numpy as np
@@ -165,12 +165,8 @@ def make_env(env_id, render):
     for w in caught:  # "Hopper-v4 is out of date": the training run noted it; the model needs the version it learned
         if "is out of date" not in str(w.message):
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-    if render and hasattr(env.unwrapped, "mujoco_renderer"):
-        import mujoco  # the locomotion models' camera "track" follows the body; Gymnasium's default one stays put
-
-        camera = mujoco.mj_name2id(env.unwrapped.model, mujoco.mjtObj.mjOBJ_CAMERA, "track")
-        if camera >= 0:
-            env.unwrapped.mujoco_renderer.camera_id = camera
+    if render:
+        track_camera(env)
     return env
 
 
@@ -208,35 +204,6 @@ def make_policy(data, key, env, env_id):
 # ---- videos -----------------------------------------------------------------------------------------------------
 
 
-class VideoFrames(gym.Wrapper):
-    """Frames an MP4 encoder takes: uint8 RGB, even sides, at least 160 pixels (MinAtar renders 10x10 floats)."""
-
-    def render(self):
-        frame = self.env.render()
-        if frame.dtype != np.uint8:  # floats in [0, 1]
-            frame = (np.clip(frame, 0.0, 1.0) * 255).round().astype(np.uint8)
-        scale = -(-160 // max(frame.shape[:2]))
-        if scale > 1:
-            frame = frame.repeat(scale, 0).repeat(scale, 1)
-        return frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2]
-
-
-class RecordVideo(gym.wrappers.RecordVideo):
-    """Gymnasium's RecordVideo, writing each frame exactly once: moviepy 2.2.1's ImageSequenceClip repeats and skips
-    frames (its frame start times are float32, moviepy issue #2412) and can drop the last one (#2507)."""
-
-    def stop_recording(self):
-        from moviepy.video.io.ImageSequenceClip import ImageSequenceClip
-
-        if self.recorded_frames:
-            n, fps = len(self.recorded_frames), self.frames_per_sec
-            clip = ImageSequenceClip(self.recorded_frames, fps=fps)
-            clip.images_starts = [(i - 0.5) / fps for i in range(n)]  # frame i is read at t = i / fps
-            clip.duration = clip.end = (n + 0.5) / fps  # moviepy writes int(duration * fps) frames: n
-            clip.write_videofile(os.path.join(self.video_folder, f"{self._video_name}.mp4"), logger=None)
-        self.recorded_frames, self.recording, self._video_name = [], False, None
-
-
 def video_env(env, args, env_id):
     """env with every episode recorded into the video folder; checks that it renders and the folder is writable."""
     try:
@@ -260,7 +227,7 @@ def video_env(env, args, env_id):
     try:
         with warnings.catch_warnings():  # "Overwriting existing videos": the same command writes the same files
             warnings.simplefilter("ignore")
-            env = RecordVideo(VideoFrames(env), folder, episode_trigger=lambda _: True, name_prefix=prefix)
+            env = record_video(env, folder, lambda _: True, prefix)
     except gym.error.DependencyNotInstalled as error:
         fail(f"--capture-video needs moviepy (pip install -r requirements.txt): {first_line(error)}")
     return env, folder, [os.path.join(folder, f"{prefix}-episode-{i}.mp4") for i in range(args.episodes)]

@@ -157,8 +157,8 @@ class Run:
                     shutil.rmtree(self.run_dir, ignore_errors=True)
                 raise
         if args.capture_video:  # recording renders only: it draws from no generator and does not change the training
-            self.eval_env = gym.wrappers.RecordVideo(self.eval_env, f"{self.run_dir}/videos", disable_logger=True,
-                                                     episode_trigger=lambda episode: episode % args.eval_episodes == 0)
+            self.eval_env = record_video(self.eval_env, f"{self.run_dir}/videos",
+                                         lambda episode: episode % args.eval_episodes == 0, "rl-video")
         if ckpt is None:
             obs = self.env.reset(seed=args.seed)[0]
         else:
@@ -518,6 +518,55 @@ def upload_videos(run):
         if name.endswith(".mp4"):
             run.uploaded.add(name)
             wandb.save(os.path.join(folder, name), base_path=run.run_dir, policy="now")
+
+
+def record_video(env, folder, episode_trigger, name_prefix):
+    """env recording the episodes episode_trigger picks into folder as MP4s: from the MuJoCo model's tracking camera,
+    every frame exactly once, as uint8 frames an encoder takes (--capture-video here, enjoy.py's too)."""
+    track_camera(env)
+    return RecordVideo(VideoFrames(env), folder, episode_trigger=episode_trigger, name_prefix=name_prefix,
+                       disable_logger=True)
+
+
+def track_camera(env):
+    """Render a MuJoCo locomotion task from its model's camera "track", which follows the body: Gymnasium's default
+    free camera stays where the episode began, and a policy that walks leaves the picture within seconds."""
+    renderer = getattr(env.unwrapped, "mujoco_renderer", None)
+    if renderer is not None:
+        import mujoco
+
+        camera = mujoco.mj_name2id(env.unwrapped.model, mujoco.mjtObj.mjOBJ_CAMERA, "track")
+        if camera >= 0:
+            renderer.camera_id = camera
+
+
+class VideoFrames(gym.Wrapper):
+    """Frames an MP4 encoder takes: uint8 RGB, even sides, at least 160 pixels (MinAtar renders 10x10 floats)."""
+
+    def render(self):
+        frame = self.env.render()
+        if frame.dtype != np.uint8:  # floats in [0, 1]
+            frame = (np.clip(frame, 0.0, 1.0) * 255).round().astype(np.uint8)
+        scale = -(-160 // max(frame.shape[:2]))
+        if scale > 1:
+            frame = frame.repeat(scale, 0).repeat(scale, 1)
+        return frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2]
+
+
+class RecordVideo(gym.wrappers.RecordVideo):
+    """Gymnasium's RecordVideo, writing each frame exactly once: moviepy 2.2.1's ImageSequenceClip repeats and skips
+    frames (its frame start times are float32, moviepy issue #2412) and can drop the last one (#2507)."""
+
+    def stop_recording(self):
+        from moviepy.video.io.ImageSequenceClip import ImageSequenceClip
+
+        if self.recorded_frames:
+            n, fps = len(self.recorded_frames), self.frames_per_sec
+            clip = ImageSequenceClip(self.recorded_frames, fps=fps)
+            clip.images_starts = [(i - 0.5) / fps for i in range(n)]  # frame i is read at t = i / fps
+            clip.duration = clip.end = (n + 0.5) / fps  # moviepy writes int(duration * fps) frames: n
+            clip.write_videofile(os.path.join(self.video_folder, f"{self._video_name}.mp4"), logger=None)
+        self.recorded_frames, self.recording, self._video_name = [], False, None
 
 
 def log_flags(writer, flags):

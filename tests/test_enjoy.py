@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, _run
+from conftest import ROOT, _run, read_video
 
 import dqn
 import enjoy as enjoy_module
@@ -210,16 +210,6 @@ def test_bad_input_from_a_shell(models, tmp_path):
     assert len(out.stderr.splitlines()) == 1 and out.stderr.startswith("enjoy.py: error: cannot load"), out.stderr
 
 
-def read_video(path):
-    """Every frame of an MP4, decoded by ffmpeg (imageio-ffmpeg, which moviepy installs), as uint8 HxWx3 arrays."""
-    import imageio_ffmpeg
-
-    reader = imageio_ffmpeg.read_frames(str(path))
-    meta = next(reader)
-    width, height = meta["size"]
-    return [np.frombuffer(raw, np.uint8).reshape(height, width, 3) for raw in reader]
-
-
 @pytest.mark.slow
 def test_capture_video_writes_every_frame(models, tmp_path, monkeypatch, capsys):
     model = tmp_path / "run" / "model.pt"  # a copy: the videos go next to it, into run/videos/enjoy/
@@ -285,20 +275,6 @@ print(((frame[..., 0] > frame[..., 1] + 40) & (frame[..., 0] > frame[..., 2] + 4
         assert out.returncode == 0, out.stderr
         orange[camera] = int(out.stdout.split()[-1])
     assert orange["track"] > 50 and orange["default"] == 0, orange
-
-
-def test_video_frames_of_minatar_are_uint8_and_large():
-    """MinAtar renders 10x10 float RGB in [0, 1]; the encoder gets uint8 frames of at least 160 pixels."""
-
-    class Grid(gym.Env):
-        render_mode = "rgb_array"
-
-        def render(self):
-            return np.linspace(0, 1, 300).reshape(10, 10, 3)
-
-    frame = enjoy_module.VideoFrames(Grid()).render()
-    assert frame.dtype == np.uint8 and frame.shape == (160, 160, 3)
-    assert frame[0, 0, 0] == 0 and frame[-1, -1, -1] == 255 and (frame[:16, :16] == frame[0, 0]).all()
 
 
 def test_networks_are_the_training_scripts_own():

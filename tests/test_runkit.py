@@ -26,6 +26,7 @@ from conftest import (
     exits_2_with_one_line,
     only_run_dir,
     read_scalars,
+    read_video,
     saved_model,
 )
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
@@ -368,8 +369,6 @@ def test_sps_is_the_throughput_of_the_last_window(tmp_path, monkeypatch):
 def test_capture_video_records_evaluations_and_does_not_change_training(run_script, tmp_path):
     """--capture-video: one MP4 per evaluation (its first episode: 200 steps of Pendulum), and the same networks as
     without it, bit for bit (rendering draws from no generator)."""
-    from moviepy import VideoFileClip
-
     flags = ["--env-id", "Pendulum-v1", "--threads", 1, "--total-timesteps", 300, "--learning-starts", 200,
              "--batch-size", 32, "--eval-every", 150, "--eval-episodes", 2, "--save-model", "--checkpoint-every", 0]
     models = []
@@ -383,12 +382,58 @@ def test_capture_video_records_evaluations_and_does_not_change_training(run_scri
     videos = sorted((only_run_dir(tmp_path / "True") / "videos").glob("*.mp4"))
     assert [v.name for v in videos] == ["step150-episode-0.mp4", "step300-episode-2.mp4"]
     for path in videos:
-        with VideoFileClip(str(path)) as clip:
-            frames = list(clip.iter_frames())
-        # RecordVideo keeps 201 frames (the reset's and 200 steps'); moviepy 2.2.1 writes 200 of them (the clip's
-        # duration, 201/30 s, loses the last frame to rounding): measured with ffmpeg's own frame count too
-        assert len(frames) == 200 and frames[0].std() > 0, (path, len(frames))
+        frames = read_video(path)  # the reset's frame and one per step, each once (Gymnasium's own writer drops one)
+        assert len(frames) == 201 and frames[0].std() > 0, (path, len(frames))
     assert not (only_run_dir(tmp_path / "False") / "videos").exists()
+
+
+@pytest.mark.slow
+def test_training_videos_follow_the_walker_and_show_minatar_large(run_script, tmp_path):
+    """--capture-video renders a MuJoCo task from the model's tracking camera, as enjoy.py does (Gymnasium's default
+    free camera stays where the episode began), and MinAtar's 10x10 float frames as uint8 frames of 160 pixels."""
+    flags = ["--threads", 1, "--total-timesteps", 300, "--learning-starts", 100, "--eval-every", 300,
+             "--eval-episodes", 1, "--capture-video", "--checkpoint-every", 0]
+    for script, env_id in (("sac.py", "Walker2d-v4"), ("dqn.py", "MinAtar/Breakout-v1")):
+        cwd = tmp_path / script
+        cwd.mkdir()
+        result = run_script(script, "--env-id", env_id, *flags, *(["--batch-size", 32] * (script == "sac.py")),
+                            cwd=cwd)
+        assert result.returncode == 0, result.stderr
+        (video,) = (only_run_dir(cwd) / "videos").glob("*.mp4")
+        first = read_video(video)[0].astype(int)
+        if script == "dqn.py":
+            assert first.shape == (160, 160, 3) and first.std() > 10, first.shape
+            continue
+        code = ("import sys, gymnasium as gym, mujoco\n"
+                "env = gym.make('Walker2d-v4', render_mode='rgb_array')\n"
+                "if sys.argv[1] == 'track':  # the model's camera, which follows the body\n"
+                "    model = env.unwrapped.model\n"
+                "    env.unwrapped.mujoco_renderer.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "
+                "'track')\n"
+                "env.reset(seed=0)\nsys.stdout.buffer.write(env.render().tobytes())")
+        errors = {}
+        for camera in ("track", "default"):
+            out = subprocess.run([sys.executable, "-W", "ignore", "-c", code, camera], cwd=tmp_path, timeout=300,
+                                 env=dict(os.environ, MUJOCO_GL="egl", PYTHONPATH=str(ROOT)), capture_output=True)
+            assert out.returncode == 0, out.stderr
+            frame = np.frombuffer(out.stdout, np.uint8).reshape(first.shape).astype(int)
+            errors[camera] = np.abs(first - frame).mean()  # the start pose (reset noise 0.005) seen from each camera
+        assert errors["track"] < 10 and errors["default"] > 5 * errors["track"], errors  # measured: 3.2, 84.6
+
+
+def test_video_frames_of_minatar_are_uint8_and_large():
+    """MinAtar renders 10x10 float RGB in [0, 1]; the encoder gets uint8 frames of at least 160 pixels."""
+
+    class Grid(gym.Env):
+        render_mode = "rgb_array"
+
+        def render(self):
+            return np.linspace(0, 1, 300).reshape(10, 10, 3)
+
+    frame = runkit.VideoFrames(Grid()).render()
+    assert frame.dtype == np.uint8 and frame.shape == (160, 160, 3)
+    assert frame[0, 0, 0] == 0 and frame[-1, -1, -1] == 255 and (frame[:16, :16] == frame[0, 0]).all()
+
 
 
 PARSED_SCRIPTS = ["sac.py", "sac_doubel.py", "sac_doubel_nb.py", "sac_bc.py", "dqn.py", "dqn_doubel.py",
