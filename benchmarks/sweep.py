@@ -41,6 +41,9 @@ extended with STUDY_FLAGS (`--raw-dir benchmarks/results/sweep_raw --out-md benc
     python benchmarks/sweep.py --grid walker-must hopper-should lam-sweep --workers 2 \
         --raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/sample_efficiency.md --commit
                                                     # the whole study on this machine, one queue, resumable
+    python benchmarks/sweep.py --grid walker-500k-entropy walker-500k-nb walker-500k-t10 --workers 2 \
+        --raw-dir benchmarks/results/sweep_raw --out-md benchmarks/results/ --commit
+                                                    # the 500K grids, one queue, each grid its own page there
     python benchmarks/sweep.py --grid paper --dry-run                        # the full Table 2 grid: 700 jobs
     python benchmarks/sweep.py --grid paper --launcher slurm --slurm-partition cpu --timeout-min 1440 \
         --slurm-extra account=myproj --slurm-setup 'module load gcc' --dry-run     # what sbatch gets
@@ -114,7 +117,7 @@ class Args:
     benchmarks/results/sample_efficiency.md."""
 
     grid: tuple[str, ...] = ("walker-must",)
-    """named grid of benchmarks/sweep_grids.py, e.g. walker-must, paper (several study grids: one queue, in order)"""
+    """named grid of benchmarks/sweep_grids.py, e.g. walker-must, paper (several grids: one queue, in order)"""
     variants: tuple[str, ...] = ()
     """run these variants (labels of VARIANTS in benchmarks/sweep_grids.py) instead of the grid's"""
     envs: tuple[str, ...] = ()
@@ -134,7 +137,8 @@ class Args:
     raw_dir: str = RAW_DIR
     """where the job folders go: <raw-dir>/<grid>/<variant>/<env>/seed<K>/ (the committed study: STUDY_FLAGS)"""
     out_md: str = OUT_MD
-    """the report (its PNGs go beside it, named after it)"""
+    """the report (its PNGs go beside it, named after it); for several grids of their own pages, the folder of
+    their pages (FOLDER/: each grid's page FOLDER/<grid>.md, '-' as '_')"""
     dry_run: bool = False
     """list the jobs (one command each, and whether each is done) and run nothing"""
     only_report: bool = False
@@ -324,21 +328,33 @@ def check_grid_names(cli):
     for one in cli.grid:
         if one not in GRIDS:
             fail(f"unknown grid '{one}' (known: {', '.join(GRIDS)})")
-    if len(cli.grid) > 1:  # one report page covers several grids only for the study's grids
+    if len(cli.grid) > 1:  # one queue: the study's grids share one page; any other grid has its own
         if is_custom_flags(cli) or cli.seeds or cli.only_report:
             fail("several grids take no --variants, --envs, --overrides, --flags, --total-timesteps, --seeds or "
                  "--only-report: name one grid for those")
-        others = [g for g in cli.grid if g not in STUDY_GRIDS]
-        if others:
-            fail(f"several grids run as one queue only for the study's grids ({', '.join(STUDY_GRIDS)}), whose "
-                 f"one page covers them all; run {', '.join(others)} on its own")
+        study = [g for g in cli.grid if g in STUDY_GRIDS]
+        if study and len(study) < len(cli.grid):
+            fail(f"the study's grids ({', '.join(STUDY_GRIDS)}) share one page; run "
+                 f"{', '.join(g for g in cli.grid if g not in STUDY_GRIDS)} apart from {', '.join(study)}")
+        if not study and not (cli.out_md == OUT_MD or cli.out_md.endswith("/") or Path(cli.out_md).is_dir()):
+            fail(f"several grids of their own pages take --out-md FOLDER/ (each grid's page FOLDER/<grid>.md), got "
+                 f"'{cli.out_md}'")
     return cli
+
+
+def page_of(cli, one):
+    """The report page of grid `one`: --out-md, or, for several grids of their own pages, <grid>.md in --out-md's
+    folder ('-' as '_': walker-500k-nb's is walker_500k_nb.md; the default --out-md's folder, runs_benchmark/)."""
+    if len(cli.grid) == 1 or one in STUDY_GRIDS:
+        return cli.out_md
+    folder = Path(cli.out_md).parent if cli.out_md == OUT_MD else Path(cli.out_md)
+    return str(folder / f"{one.replace('-', '_')}.md")
 
 
 def grid_jobs(cli, one):
     """(Args of the named grid `one`, its Grid, its jobs), checked; the grid (maybe one of the flags' own) is
     registered in GRIDS and GRID_FLAGS under its folder name."""
-    args = replace(cli, grid=one)
+    args = replace(cli, grid=one, out_md=page_of(cli, one))
     check_args(args)
     name, grid, GRID_FLAGS[name] = selected_grid(args)
     GRIDS[name] = grid
@@ -403,15 +419,17 @@ def report_is_current(args, per_grid):
     return newest is None or (out.exists() and out.stat().st_mtime >= newest)
 
 
-REPORT_FAILURES = []  # one entry per report written after a run: None, or why it failed
+REPORT_FAILURES = {}  # the last report written of each page: None, or why it failed
 
 
-def done_hook(args, command):
+def done_hook(per_grid, command):
     """What the launchers call after each finished run: the report of the run's grid, then the commit."""
+    by_grid = {args.grid: args for args, _, _ in per_grid}
 
     def on_done(job):
+        args = by_grid[job["grid"]]
         if not args.no_report:
-            REPORT_FAILURES.append(rewrite_report(args, job["grid"], command))
+            REPORT_FAILURES[args.out_md] = rewrite_report(args, job["grid"], command)
         if args.commit:
             try:
                 commit_run(args, job)
@@ -466,17 +484,23 @@ def main():
         return 0
     t0 = time.time()
     jobs = [j for _, _, grid_jobs in per_grid for j in grid_jobs]
-    n_done, n_failed, n_skipped, n_stopped = launch(args, per_grid, done_hook(args, command))
+    n_done, n_failed, n_skipped, n_stopped = launch(args, per_grid, done_hook(per_grid, command))
     left = sum(not job_done(j) for j in jobs)
     print(f"sweep {' '.join(a.grid for a, _, _ in per_grid)}: {n_done} runs finished now, {n_failed} failed, {left} "
           f"of {len(jobs)} not finished ({(time.time() - t0) / 60:.1f} min)", flush=True)
-    if not args.no_report and not report_is_current(args, per_grid):  # missing or stale: written now
-        REPORT_FAILURES.append(rewrite_report(args, per_grid[-1][0].grid, command))
-        if REPORT_FAILURES[-1] is None and args.commit:
-            runner.commit_report(args)
-    if REPORT_FAILURES and REPORT_FAILURES[-1] is not None:  # the page on disk is not what the runs give
-        print(f"sweep.py: error: the report failed ({REPORT_FAILURES[-1]}); {args.out_md} is not up to date: fix "
-              "the cause and run the same command again (or with --only-report)", file=sys.stderr)
+    pages = {}  # one page covers the study's grids; any other grid has its own
+    for page in per_grid:
+        pages.setdefault(page[0].out_md, []).append(page)
+    for covered in pages.values():
+        last = covered[-1][0]
+        if not last.no_report and not report_is_current(last, covered):  # missing or stale: written now
+            REPORT_FAILURES[last.out_md] = rewrite_report(last, last.grid, command)
+            if REPORT_FAILURES[last.out_md] is None and last.commit:
+                runner.commit_report(last)
+    failed = {page: why for page, why in REPORT_FAILURES.items() if why is not None}
+    if failed:  # the page on disk is not what the runs give
+        print(f"sweep.py: error: the report failed ({next(iter(failed.values()))}); {', '.join(failed)} not up to "
+              "date: fix the cause and run the same command again (or with --only-report)", file=sys.stderr)
         return 1
     if n_skipped:
         print(f"sweep.py: {n_skipped} runs not started: their script is missing or uncommitted", file=sys.stderr)

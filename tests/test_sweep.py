@@ -187,8 +187,8 @@ def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_repor
     for bad, message in ((["--seeds", "1"], "several grids take no"), (["--only-report"], "several grids take no"),
                          (["--total-timesteps", "2000"], "several grids take no"),
                          (["--envs", "Ant-v4"], "several grids take no"),
-                         (["tiny"], "only for the study's grids (walker-must, hopper-should, lam-sweep), whose one "
-                                    "page covers them all; run tiny on its own"),
+                         (["tiny"], "the study's grids (walker-must, hopper-should, lam-sweep) share one page; run "
+                                    "tiny apart from hopper-should, lam-sweep"),
                          (["nope"], "unknown grid 'nope'")):
         p = run_sweep("--grid", "hopper-should", "lam-sweep", *bad, "--dry-run", "--raw-dir", tmp_path / "raw")
         assert p.returncode == 2 and p.stderr.count("\n") == 1 and message in p.stderr, (bad, p.stderr)
@@ -214,6 +214,20 @@ def test_several_study_grids_are_one_queue_and_each_run_gets_its_own_grids_repor
     assert calls == [(2, ["hopper-should"] * 15 + ["lam-sweep"] * 15)]  # one pool: a freed core starts the next grid
     assert [c[2:5] for c in children] == [["--grid", "hopper-should", "--only-report"],
                                           ["--grid", "lam-sweep", "--only-report"]]
+    # grids of their own pages (the 500K ones): one queue, each run's report on its grid's page in --out-md's folder
+    p = run_sweep("--grid", "walker-500k-nb", "walker-500k-t10", "--dry-run", "--raw-dir", tmp_path / "raw",
+                  "--out-md", tmp_path / "pages.md")
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "take --out-md FOLDER/" in p.stderr, p.stderr
+    calls.clear()
+    children.clear()
+    monkeypatch.setattr(sys, "argv", ["sweep.py", "--grid", "walker-500k-nb", "walker-500k-t10", "--workers", "2",
+                                      "--raw-dir", str(tmp_path / "raw"), "--out-md", f"{tmp_path}/pages/"])
+    assert sweep.main() == 0
+    assert calls == [(2, ["walker-500k-nb"] * 8 + ["walker-500k-t10"] * 3)]
+    assert [(c[2:5], c[c.index("--out-md") + 1]) for c in children] == [
+        (["--grid", "walker-500k-nb", "--only-report"], str(tmp_path / "pages" / "walker_500k_nb.md")),
+        (["--grid", "walker-500k-t10", "--only-report"], str(tmp_path / "pages" / "walker_500k_t10.md"))]
+    assert sweep.page_of(sweep.Args(grid=("walker-500k-nb", "dqn-a4")), "dqn-a4") == "runs_benchmark/dqn_a4.md"
     # submitit: the second grid's uncommitted script stops the runner before the first grid's array is submitted
     submitted = []
     monkeypatch.setattr(sweep_runner, "script_state", lambda script: "uncommitted" if script == "sac_bc.py" else "ok")
