@@ -1111,7 +1111,31 @@ def entropy_lines(raw_dir, grid, runs):
     else:
         lines.append("- Whether the paper's SAC lies inside SAC at -6's interval: not testable yet.")
     lines.append(sentence(("DouBel", "-6"), ("SAC", "-6"), "DouBel at target -6", "SAC at target -6", False))
+    lines += ["", target_entropy_verdict(cells[("SAC", "-6")], cells[("SAC", "-3")], len(grid.seeds), paper_m,
+                                         paper_h)]
     return lines + [""]
+
+
+def target_entropy_verdict(sac6, sac3, n_seeds, paper_m, paper_h):
+    """The grid's question in one bold sentence, once every seed of SAC has a final at both targets: the target
+    entropy explains the paper's weaker SAC only if SAC at -6 is below SAC at -3 (Welch CI) and the paper's SAC mean
+    is inside SAC at -6's 95% interval; SAC at -6 not below SAC at -3 rules this cause out."""
+    if len(sac6) < n_seeds or len(sac3) < n_seeds:
+        return (f"The verdict on the target entropy waits for every seed of SAC at both targets ({len(sac6)} of "
+                f"{n_seeds} finished at -6, {len(sac3)} of {n_seeds} at -3).")
+    d, lo, hi = diff_ci(sac6, sac3)
+    m, h = mean_ci(sac6)
+    inside = m - h <= paper_m <= m + h
+    nums = (f"SAC at -6 − SAC at -3 = {num(d)}, 95% Welch CI [{num(lo)}, {num(hi)}] ({len(sac6)} and {len(sac3)} "
+            f"runs); the paper's SAC, {num(paper_m)} ± {num(paper_h)}, is {'inside' if inside else 'outside'} SAC at "
+            f"-6's interval [{num(m - h)}, {num(m + h)}]")
+    if hi >= 0:
+        return (f"**The target entropy does not explain the paper's weaker SAC: this cause is ruled out.** With "
+                f"stable-baselines3's -6, SAC is {'stronger still' if lo > 0 else 'no weaker'}: {nums}.")
+    if inside:
+        return (f"**The target entropy can explain the paper's weaker SAC**: at -6, SAC falls to the paper's: {nums}.")
+    return (f"**The target entropy explains part of the paper's weaker SAC, not all of it**: at -6, SAC is weaker, "
+            f"but not as weak as the paper's: {nums}.")
 
 
 def other_grid_finals(raw_dir, grid_name, variant, seeds):

@@ -732,6 +732,47 @@ def test_the_500k_page_states_the_headline_in_one_sentence_with_its_ci(tmp_path,
             in text)
 
 
+SAC_AT_3 = [3500.0, 3300.0, 3400.0, 3700.0, 3900.0]
+
+
+@pytest.mark.parametrize("sac6, verdict", [
+    ([4200.0, 4500.0, 4100.0, 3900.0, 4600.0], "**The target entropy does not explain the paper's weaker SAC: this "
+                                               "cause is ruled out.** With stable-baselines3's -6, SAC is stronger "
+                                               "still"),
+    ([3300.0, 3800.0, 3500.0, 3600.0, 3900.0], "this cause is ruled out.** With stable-baselines3's -6, SAC is no "
+                                               "weaker"),
+    ([2500.0, 2700.0, 2400.0, 2800.0, 2600.0], "**The target entropy can explain the paper's weaker SAC**"),
+    ([3000.0, 3100.0, 3050.0, 2950.0, 3020.0], "**The target entropy explains part of the paper's weaker SAC, not "
+                                               "all of it**"),
+    ([2500.0, 2700.0, 2400.0, 2800.0], "The verdict on the target entropy waits for every seed of SAC at both "
+                                       "targets (4 of 5 finished at -6, 5 of 5 at -3)."),
+])  # fmt: skip
+def test_the_entropy_page_rules_the_target_entropy_in_or_out_from_the_welch_ci(tmp_path, sac6, verdict):
+    """walker-500k-entropy's 2x2: target -3 from walker-500k's runs of seeds 1-5 on disk, target -6 from this grid's;
+    the one bold sentence follows the Welch CI of SAC at -6 minus SAC at -3 and the paper's 2608 against SAC at -6's
+    t interval, and waits while a seed of SAC is missing."""
+    raw = tmp_path / "raw"
+    for seed, final in enumerate(SAC_AT_3, 1):
+        fake_run(raw, "walker-500k", "SAC", seed, [final / 2, final], [10.0, 10.0], total=500_000)
+        fake_run(raw, "walker-500k", "DouBel", seed, [final / 2, final + 100], [10.0, 10.0], total=500_000)
+    grid = sweep_grids.GRIDS["walker-500k-entropy"]
+    runs = {("Walker2d-v4", "SAC (entropy -6)"): [(None, None, {"eval/episodic_return": [(500_000, v)]})
+                                                  for v in sac6]}
+    text = "\n".join(sweep_report.entropy_lines(raw, grid, runs))
+    assert verdict in text, text
+    assert "- DouBel at target -6 against DouBel at target -3: not testable yet" in text
+    a, b = np.array(sac6), np.array(SAC_AT_3)  # Welch's t and the t interval, computed here
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    h = stats.t.ppf(0.975, (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))) * math.sqrt(va + vb)
+    d, ha = a.mean() - b.mean(), stats.t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / math.sqrt(len(a))
+    assert f"difference {d:.0f}, 95% Welch CI [{d - h:.0f}, {d + h:.0f}]." in text
+    assert f"SAC at -6's 95% interval [{a.mean() - ha:.0f}, {a.mean() + ha:.0f}]." in text
+    if len(a) == 5:
+        assert f"SAC at -6 − SAC at -3 = {d:.0f}, 95% Welch CI [{d - h:.0f}, {d + h:.0f}] (5 and 5 runs)" in text
+        assert (d + h < 0) == ("is below SAC at target -3" in text) == ("ruled out" not in text)
+        assert (a.mean() - ha <= 2608 <= a.mean() + ha) == ("2608 ± 449, is inside" in text)
+
+
 def test_each_fifth_of_the_budget_says_how_many_runs_once():
     """The milestone table: one run is its value with (n=1), two are mean ± t CI with (n=2), none is a dash."""
     evals = {"eval/episodic_return": [(100, 10.0), (200, 20.0)]}
