@@ -105,8 +105,9 @@ GRIDS = {
                              "paper's DouBel-over-SAC gap does not appear here: DouBel > SAC is undecided at every "
                              "fifth of the budget. Why the paper's SAC was weaker is not known. It is not the target "
                              "entropy: at stable-baselines3's -6 instead of Table 3's -3, SAC ends higher still "
-                             "([walker_500k_entropy.md](walker_500k_entropy.md)); and sac.py is not significantly "
-                             "weaker than stable-baselines3's SAC at 100K steps ([sb3_baseline.md](sb3_baseline.md))"),
+                             "and DouBel > SAC stays undecided ([walker_500k_entropy.md](walker_500k_entropy.md)); "
+                             "and sac.py is not significantly weaker than stable-baselines3's SAC at 100K steps "
+                             "([sb3_baseline.md](sb3_baseline.md))"),
     "walker-500k-h3": Grid(("DouBel (H3)", "SAC (H3)"), ("Walker2d-v4",), (1, 2, 3, 4, 5), 500_000,
                            common_flags=("--checkpoint-every", "10000")),
     # Is the paper's weaker SAC its target entropy? Table 3 gives MBPO's -3 (walker-500k's runs); stable-baselines3,
